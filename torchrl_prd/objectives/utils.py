@@ -3,16 +3,24 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 
-__all__ = ["get_checked", "explained_variance", "onehot_actions"]
+__all__ = ["MissingKeyError", "get_checked", "explained_variance", "onehot_actions"]
+
+
+class MissingKeyError(KeyError):
+    """A ``KeyError`` whose message prints as written (``KeyError`` would quote it)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 def get_checked(tensordict: TensorDictBase, key: NestedKey, *, what: str) -> torch.Tensor:
     """``tensordict.get(key)`` with an error naming the missing key and what it should hold."""
+    key = unravel_key(key)
     value = tensordict.get(key, None)
     if value is None:
-        raise KeyError(
+        raise MissingKeyError(
             f"missing key {key!r} ({what}); the tensordict has keys "
             f"{sorted(map(str, tensordict.keys(True, True)))}. Rename with loss.set_keys(...)."
         )

@@ -1,0 +1,115 @@
+"""PRDCritic: layout, invariance of V_ij to a_i, and agreement with the paper's naive form."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from torchrl_prd import PRDCritic
+
+M, OBS, A = 4, 6, 5
+
+
+def critic_input(batch, seed=0, group="agents"):
+    g = torch.Generator().manual_seed(seed)
+    agents = TensorDict(
+        {
+            "observation": torch.randn(*batch, M, OBS, generator=g),
+            "action": torch.randint(A, (*batch, M), generator=g),
+            "probs": torch.softmax(torch.randn(*batch, M, A, generator=g), -1),
+        },
+        [*batch, M],
+    )
+    return TensorDict({group: agents}, list(batch))
+
+
+def naive_values(net, obs, action, probs):
+    """The research code's form: one attention output per i with a_i replaced by π_i."""
+    e = net.state_embed(obs)
+    w = net.attention(e)
+    onehot = torch.nn.functional.one_hot(action, A).float()
+    out = torch.empty(*obs.shape[:-2], M, M, 1)
+    for i in range(M):
+        acts = onehot.clone()
+        acts[..., i, :] = probs[..., i, :]
+        u = net.attention_value(torch.cat([e, acts], -1))  # [*, M(k), d]
+        for j in range(M):
+            h = (w[..., :, j, None] * u).sum(-2)
+            out[..., i, j, :] = net.head(torch.cat([h, e[..., j, :]], -1))
+    return out
+
+
+def test_is_a_tensordict_module_with_paper_keys():
+    critic = PRDCritic(M, OBS, A)
+    assert isinstance(critic, TensorDictModule)
+    assert critic.in_keys == [("agents", "observation"), ("agents", "action"), ("agents", "probs")]
+    assert critic.out_keys == [("agents", "pairwise_value"), ("agents", "attention_weight")]
+    assert critic.module.embed_dim == 128
+
+
+@pytest.mark.parametrize("batch", [(), (7,), (2, 7), (2, 3, 7)])
+def test_shapes_and_columns_sum_to_one(batch):
+    td = PRDCritic(M, OBS, A)(critic_input(batch))
+    value = td["agents", "pairwise_value"]
+    weight = td["agents", "attention_weight"]
+    assert value.shape == (*batch, M, M, 1)
+    assert weight.shape == (*batch, M, M)
+    torch.testing.assert_close(weight.sum(-2), torch.ones(*batch, M))
+    assert not torch.allclose(weight.sum(-1), torch.ones(*batch, M))  # rows do not
+
+
+def test_value_row_i_independent_of_action_i():
+    torch.manual_seed(0)
+    critic = PRDCritic(M, OBS, A)
+    td = critic_input((3, 5))
+    base = critic(td.clone())["agents", "pairwise_value"]
+    for i in range(M):
+        perturbed = td.clone()
+        perturbed["agents", "action"][..., i] = (td["agents", "action"][..., i] + 1) % A
+        value = critic(perturbed)["agents", "pairwise_value"]
+        torch.testing.assert_close(value[..., i, :, :], base[..., i, :, :])
+        others = [k for k in range(M) if k != i]
+        # the other rows condition on a_i and must move
+        assert (value[..., others, :, :] - base[..., others, :, :]).abs().max() > 1e-6
+
+
+def test_matches_naive_materialised_formulation():
+    torch.manual_seed(1)
+    critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=16)
+    td = critic_input((2, 3))
+    out = critic(td.clone())["agents", "pairwise_value"]
+    a = td["agents"]
+    expected = naive_values(critic.module, a["observation"], a["action"], a["probs"])
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_onehot_actions_equal_categorical():
+    critic = PRDCritic(M, OBS, A)
+    td = critic_input((4,))
+    onehot = td.clone()
+    onehot["agents", "action"] = torch.nn.functional.one_hot(td["agents", "action"], A).float()
+    torch.testing.assert_close(
+        critic(td)["agents", "pairwise_value"], critic(onehot)["agents", "pairwise_value"]
+    )
+
+
+def test_custom_group():
+    td = PRDCritic(M, OBS, A, group="team")(critic_input((3,), group="team"))
+    assert td["team", "pairwise_value"].shape == (3, M, M, 1)
+
+
+def test_bad_inputs_name_what_is_wrong():
+    critic = PRDCritic(M, OBS, A)
+    td = critic_input((3,))
+    wrong_agents = TensorDict(
+        {"agents": td["agents"][:, :3]}, [3]
+    )  # 3 agents instead of 4
+    with pytest.raises(ValueError, match="n_agents=4"):
+        critic(wrong_agents)
+    bad_action = td.clone()
+    bad_action["agents"].set("action", torch.zeros(3, M, 2), inplace=False)
+    with pytest.raises(ValueError, match="one-hot actions must have shape"):
+        critic(bad_action)
+    with pytest.raises(ValueError, match="must be positive"):
+        PRDCritic(0, OBS, A)

@@ -1,0 +1,181 @@
+"""The attention critic of PRD-AC (Freed et al. 2022, Sec. IV-A): ``V_ij`` and ``w_ij`` for all pairs.
+
+For every agent ``k`` the critic embeds its local observation ``e_k``, forms a key ``κ_k`` and a
+query ``q_k``, and one value per action input: ``u_k^act = f([e_k, onehot(a_k)])`` and
+``u_k^pol = f([e_k, π_k])``. Reward agent ``j`` attends over all agents with
+
+    w_kj = softmax_k( q_j · κ_k / sqrt(d) )            (each column j sums to 1)
+
+and the value of agent j's reward stream with agent i's action marginalised is
+
+    h_ij = Σ_k w_kj u_k^act + w_ij (u_i^pol − u_i^act)     V_ij = g([h_ij, e_j])
+
+i.e. the attention output of column j with agent i's action replaced by its policy. This is
+the paper's critic computed in O(M²·d) memory; the research code materialises one attention
+output per i, a ``[*, M, M, M, d]`` tensor. ``V_ij`` is independent of ``a_i`` by construction:
+row i only sees ``u_i`` through ``u_i^pol``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_prd.objectives.utils import onehot_actions
+
+__all__ = ["PRDCritic", "PRDCriticNet"]
+
+
+class PRDCriticNet(nn.Module):
+    """The plain ``nn.Module`` behind :class:`PRDCritic`: ``(obs, action, probs) -> (V, W)``.
+
+    Args:
+        n_agents (int): number of agents M the data must have.
+        observation_dim (int): size of each agent's local observation.
+        n_actions (int): number of discrete actions A.
+
+    Keyword Args:
+        embed_dim (int): width d of embeddings, keys, queries and values. Defaults to 128.
+        hidden_dim (int): width of the output MLP's hidden layer. Defaults to 128.
+        activation_class (type): activation of every MLP. Defaults to ``nn.LeakyReLU``.
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        observation_dim: int,
+        n_actions: int,
+        *,
+        embed_dim: int = 128,
+        hidden_dim: int = 128,
+        activation_class: type[nn.Module] = nn.LeakyReLU,
+    ):
+        super().__init__()
+        if n_agents < 1 or observation_dim < 1 or n_actions < 1:
+            raise ValueError(
+                f"n_agents, observation_dim and n_actions must be positive, got "
+                f"{n_agents}, {observation_dim}, {n_actions}"
+            )
+        self.n_agents = n_agents
+        self.observation_dim = observation_dim
+        self.n_actions = n_actions
+        self.embed_dim = embed_dim
+        self.state_embed = nn.Sequential(nn.Linear(observation_dim, embed_dim), activation_class())
+        self.key = nn.Linear(embed_dim, embed_dim, bias=False)
+        self.query = nn.Linear(embed_dim, embed_dim, bias=False)
+        self.attention_value = nn.Sequential(
+            nn.Linear(embed_dim + n_actions, embed_dim), activation_class()
+        )
+        self.head = nn.Sequential(
+            nn.Linear(2 * embed_dim, hidden_dim), activation_class(), nn.Linear(hidden_dim, 1)
+        )
+
+    def attention(self, embedding: torch.Tensor) -> torch.Tensor:
+        """``W[..., k, j] = w_kj``: softmax over k (dim -2) of ``q_j · κ_k / sqrt(d)``."""
+        scores = self.key(embedding) @ self.query(embedding).transpose(-1, -2)
+        return torch.softmax(scores / math.sqrt(self.embed_dim), dim=-2)
+
+    def forward(
+        self, observation: torch.Tensor, action: torch.Tensor, probs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        batch_shape = observation.shape[:-1]
+        if observation.ndim < 2 or observation.shape[-2:] != (
+            self.n_agents,
+            self.observation_dim,
+        ):
+            raise ValueError(
+                f"observation must have shape [*B, n_agents={self.n_agents}, "
+                f"observation_dim={self.observation_dim}], got {tuple(observation.shape)}"
+            )
+        action = onehot_actions(action, self.n_actions, batch_shape=batch_shape, key="action")
+        if probs.shape != action.shape:
+            raise ValueError(
+                f"probs must have shape {tuple(action.shape)} (policy probabilities per agent), "
+                f"got {tuple(probs.shape)}"
+            )
+        embedding = self.state_embed(observation)  # [*B, M, d]
+        weight = self.attention(embedding)  # [*B, M(k), M(j)]
+        u_act = self.attention_value(torch.cat([embedding, action], -1))  # [*B, M, d]
+        u_pol = self.attention_value(torch.cat([embedding, probs.to(embedding.dtype)], -1))
+        column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
+        # swap agent i's own action for its policy in every column j
+        hidden = column.unsqueeze(-3) + weight.unsqueeze(-1) * (u_pol - u_act).unsqueeze(-2)
+        reward_agent = embedding.unsqueeze(-3).expand_as(hidden)  # e_j along [..., i, j, :]
+        value = self.head(torch.cat([hidden, reward_agent], -1))  # [*B, M(i), M(j), 1]
+        return value, weight
+
+
+class PRDCritic(TensorDictModule):
+    """PRD's attention critic as a :class:`~tensordict.nn.TensorDictModule`.
+
+    Reads, for group ``group`` (default ``"agents"``):
+
+    - ``(group, "observation")`` ``[*B, M, obs]``;
+    - ``(group, "action")`` ``[*B, M]`` categorical ints, or ``[*B, M, A]`` one-hot / soft
+      actions (a distribution stands in for an action not taken, e.g. at a bootstrap step);
+    - ``(group, "probs")`` ``[*B, M, A]``: the policy's probabilities. :class:`~torchrl_prd.PRDLoss`
+      writes them (detached) before calling the critic.
+
+    Writes ``(group, "pairwise_value")`` ``[*B, M, M, 1]`` with ``[..., i, j, 0] = V_ij`` (the
+    value of agent j's reward stream given every action but agent i's) and
+    ``(group, "attention_weight")`` ``[*B, M, M]`` with ``[..., i, j] = w_ij`` (the weight agent
+    j's value places on agent i; each column sums to 1).
+
+    Args:
+        n_agents (int): number of agents M.
+        observation_dim (int): size of each agent's local observation.
+        n_actions (int): number of discrete actions A.
+
+    Keyword Args:
+        embed_dim (int): embedding width d (paper: 128).
+        hidden_dim (int): hidden width of the output MLP.
+        activation_class (type): MLP activation.
+        group (str): the agent group key. Defaults to ``"agents"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> critic = PRDCritic(n_agents=3, observation_dim=6, n_actions=5)
+        >>> td = TensorDict({"agents": TensorDict({
+        ...     "observation": torch.randn(10, 3, 6),
+        ...     "action": torch.randint(5, (10, 3)),
+        ...     "probs": torch.full((10, 3, 5), 0.2)}, [10, 3])}, [10])
+        >>> critic(td)["agents", "pairwise_value"].shape
+        torch.Size([10, 3, 3, 1])
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        observation_dim: int,
+        n_actions: int,
+        *,
+        embed_dim: int = 128,
+        hidden_dim: int = 128,
+        activation_class: type[nn.Module] = nn.LeakyReLU,
+        group: str = "agents",
+    ):
+        net = PRDCriticNet(
+            n_agents,
+            observation_dim,
+            n_actions,
+            embed_dim=embed_dim,
+            hidden_dim=hidden_dim,
+            activation_class=activation_class,
+        )
+        super().__init__(
+            net,
+            in_keys=[(group, "observation"), (group, "action"), (group, "probs")],
+            out_keys=[(group, "pairwise_value"), (group, "attention_weight")],
+        )
+        self.group = group
+
+    @property
+    def n_agents(self) -> int:
+        return self.module.n_agents
+
+    @property
+    def n_actions(self) -> int:
+        return self.module.n_actions

@@ -1,0 +1,161 @@
+"""The pairwise value estimator of PRD: ``Â_ij`` for every (acting agent i, reward agent j).
+
+``Â_ij`` is the GAE of agent j's reward stream against the baseline ``V_ij`` (the critic's value
+of j's stream with agent i's action marginalised); the critic's regression target is the
+TD(λ') return of the same stream (paper: λ = 0.98 for GAE, λ' = 0.8 for the critic). Both are
+computed with TorchRL's vectorised functionals over the ``[*B, T, M, M, 1]`` layout.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives.utils import hold_out_net, register_value_estimator
+from torchrl.objectives.value.advantages import ValueEstimatorBase
+
+from torchrl_prd.objectives.utils import get_checked, onehot_actions
+from torchrl_prd.objectives.value import (
+    bootstrap_action_input,
+    gae,
+    td_lambda_return,
+    time_dim_of,
+)
+
+__all__ = ["PairwiseGAE"]
+
+
+@register_value_estimator(
+    "pairwise_gae", default_kwargs={"gamma": 0.99, "lmbda": 0.98, "critic_lmbda": 0.8}
+)
+class PairwiseGAE(ValueEstimatorBase):
+    """GAE advantages ``Â_ij`` and TD(λ') value targets for a pairwise critic.
+
+    The critic (e.g. :class:`~torchrl_prd.PRDCritic`) is evaluated at ``s_t`` with the actions
+    taken and at ``s_{t+1}`` with the actions taken at ``t+1`` — or, where no action was taken
+    (a truncation, the batch's last step), the policy's probabilities as a soft action. Agent
+    j's reward ``("next", group, "reward")[..., j, :]`` is broadcast over rows i. Truncation
+    bootstraps from ``V(s_{t+1})``; termination does not.
+
+    Keyword Args:
+        gamma (float): discount. Defaults to 0.99.
+        lmbda (float): GAE λ of the advantages (1.0 gives Monte-Carlo returns minus ``V_ij``).
+            Defaults to 0.98.
+        critic_lmbda (float): λ of the critic's TD(λ) target. Defaults to 0.8.
+        value_network (TensorDictModule): the pairwise critic.
+        team_reward (bool): replace every stream by the sum of all agents' rewards.
+        group (str): agent group key, used for the default keys. Defaults to ``"agents"``.
+
+    Writes ``advantage`` (``(group, "pairwise_advantage")``), ``value_target``
+    (``(group, "pairwise_value_target")``) and the critic's outputs into the tensordict.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        advantage: NestedKey = ("agents", "pairwise_advantage")
+        value_target: NestedKey = ("agents", "pairwise_value_target")
+        value: NestedKey = ("agents", "pairwise_value")
+        attention_weight: NestedKey = ("agents", "attention_weight")
+        reward: NestedKey = ("agents", "reward")
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        action: NestedKey = ("agents", "action")
+        probs: NestedKey = ("agents", "probs")
+        steps_to_next_obs: NestedKey = "steps_to_next_obs"
+        sample_log_prob: NestedKey = ("agents", "action_log_prob")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    value_network: TensorDictModule
+
+    def __init__(
+        self,
+        *,
+        gamma: float,
+        lmbda: float,
+        critic_lmbda: float,
+        value_network: TensorDictModule,
+        team_reward: bool = False,
+        **kwargs,
+    ):
+        super().__init__(value_network=value_network, **kwargs)
+        for name, x in (("gamma", gamma), ("lmbda", lmbda), ("critic_lmbda", critic_lmbda)):
+            if not 0.0 <= float(x) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {x}")
+        self.gamma = float(gamma)
+        self.lmbda = float(lmbda)
+        self.critic_lmbda = float(critic_lmbda)
+        self.team_reward = team_reward
+
+    @classmethod
+    def for_loss(cls, loss_module, **hyperparams):
+        hyperparams.setdefault("team_reward", loss_module.team_reward)
+        return super().for_loss(loss_module, **hyperparams)
+
+    def _critic(self, td: TensorDictBase, params: TensorDictBase | None) -> TensorDictBase:
+        ctx = hold_out_net(self.value_network) if params is None else params.to_module(
+            self.value_network
+        )
+        with ctx:
+            return self.value_network(td)
+
+    def stream_rewards(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``("next", reward)`` as one stream per reward agent j, shaped ``[*B, 1, M, 1]``."""
+        reward = get_checked(
+            tensordict, ("next", self.tensor_keys.reward), what="per-agent reward [*B, M, 1]"
+        )
+        if self.team_reward:
+            reward = reward.sum(-2, keepdim=True)
+        return reward.unsqueeze(-3)  # column j of [..., i, j, 1]
+
+    @torch.no_grad()
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        params: TensorDictBase | None = None,
+        target_params: TensorDictBase | None = None,
+        time_dim: int | None = None,
+    ) -> TensorDictBase:
+        keys = self.tensor_keys
+        time_dim = time_dim_of(tensordict) if time_dim is None else time_dim
+        next_td = tensordict.get("next").clone(False)
+        done = get_checked(tensordict, ("next", keys.done), what="done flags [*B, 1]")
+        terminated = get_checked(
+            tensordict, ("next", keys.terminated), what="terminated flags [*B, 1]"
+        )
+        probs = get_checked(tensordict, keys.probs, what="policy probabilities [*B, M, A]")
+        action = onehot_actions(
+            get_checked(tensordict, keys.action, what="actions [*B, M]"),
+            probs.shape[-1],
+            batch_shape=probs.shape[:-1],
+            key=keys.action,
+        )
+        next_probs = get_checked(next_td, keys.probs, what="next policy probabilities")
+        next_td.set(keys.action, bootstrap_action_input(action, next_probs, done, time_dim))
+
+        self._critic(tensordict, params)
+        value = tensordict.get(keys.value)
+        # the bootstrap uses the target network when there is one (none for PRD-AC)
+        next_value = self._critic(
+            next_td, target_params if target_params is not None else params
+        ).get(keys.value)
+
+        reward = self.stream_rewards(tensordict)
+        # [*B, M, M, 1]: TD(λ) returns and GAE of r_j against V_ij for every pair
+        reward = reward.expand(value.shape)
+        advantage = gae(
+            self.gamma, self.lmbda, value, next_value, reward, done, terminated, time_dim=time_dim
+        )
+        value_target = td_lambda_return(
+            self.gamma, self.critic_lmbda, next_value, reward, done, terminated, time_dim=time_dim
+        )
+        tensordict.set(keys.advantage, advantage)
+        tensordict.set(keys.value_target, value_target)
+        return tensordict
+
+    def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
+        """TD(λ') targets only; see :meth:`forward`."""
+        return self.forward(tensordict, params=target_params).get(self.tensor_keys.value_target)

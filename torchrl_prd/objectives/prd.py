@@ -1,0 +1,353 @@
+"""PRD-AC and its actor-critic relatives (Freed et al. 2022, Sec. IV) as one TorchRL loss."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import (
+    _cache_values,
+    dispatch_value_estimator,
+    distance_loss,
+)
+
+from torchrl_prd.objectives.pairwise_gae import PairwiseGAE
+from torchrl_prd.objectives.utils import explained_variance, get_checked
+
+__all__ = ["PRDLoss", "PRD_MODES"]
+
+#: credit-assignment modes: which pairwise advantages ``Â_ij`` agent i's gradient keeps
+PRD_MODES = ("prd", "prd_soft", "shared", "greedy")
+
+
+class PRDLoss(LossModule):
+    r"""Partial Reward Decoupling actor-critic loss (PRD-AC) and its baselines.
+
+    Agent i's policy gradient keeps only the reward streams of its relevant set
+    (paper, eq. 6):
+
+    .. math::
+
+        g_i = \sum_t \nabla_{\theta} \log \pi_i(a_t^{(i)} | s_t)
+              \sum_{j:\, w_{ij}(s_t) > \epsilon} \hat A_{ij}(s_t, a_t)
+
+    where ``w_ij`` is the attention agent j's value places on agent i and ``Â_ij`` is the GAE
+    of agent j's reward against the baseline ``V_ij`` (not conditioned on ``a_i``), both from a
+    :class:`~torchrl_prd.PRDCritic`. The critic regresses ``V_ij`` on TD(λ) targets with a Huber
+    loss. ``mode`` selects the gate ``g_ij`` in ``A_i = Σ_j g_ij Â_ij``:
+
+    - ``"prd"``: ``g_ij = 1[w_ij > ε]`` (PRD-AC; ε is :attr:`relevance_threshold`);
+    - ``"prd_soft"``: ``g_ij = w_ij / max_k w_kj``, the attention rescaled per reward stream so
+      that the most-attended agent gets full credit: uniform attention gives Shared-AC, one-hot
+      attention the hard relevant set;
+    - ``"shared"``: ``g_ij = 1`` (Shared-AC); with GAE λ = 1 it is Shared-AC-MC;
+    - ``"greedy"``: ``g_ij = 1[i = j]`` (Greedy-AC); with ``team_reward=True`` it is Global-GAE.
+
+    Args:
+        actor_network (ProbabilisticTensorDictSequential): categorical policy writing
+            ``(group, "action")`` (e.g. a :class:`~torchrl.modules.ProbabilisticActor` with
+            ``torch.distributions.Categorical``).
+        critic_network (TensorDictModule): a :class:`~torchrl_prd.PRDCritic` or any module with
+            its in_keys and out_keys.
+
+    Keyword Args:
+        mode (str): one of :data:`PRD_MODES`. Defaults to ``"prd"``.
+        relevance_threshold (float): ε of the hard relevant set, ≥ 0, schedulable
+            (``loss.relevance_threshold = 0.005``; see :class:`~torchrl_prd.LinearSchedule`).
+            Defaults to 0.01.
+        team_reward (bool): replace every reward stream by the sum of all agents' rewards.
+        clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
+            float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
+        entropy_coeff (float): entropy bonus weight. Defaults to 1e-3.
+        critic_coeff (float): critic loss weight. Defaults to 1.0.
+        loss_critic_type (str): ``"smooth_l1"`` (Huber, default), ``"l2"`` or ``"l1"``.
+        group (str): agent group. Defaults to ``"agents"``.
+        reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Value estimation: ``loss.make_value_estimator("pairwise_gae", gamma=0.99, lmbda=0.98,
+    critic_lmbda=0.8)`` (these are the defaults).
+
+    Output keys: ``loss_objective``, ``loss_critic``, ``loss_entropy`` and diagnostics
+    ``entropy``, ``relevance_threshold``, ``relevant_set_size`` (mean Σ_j g_ij),
+    ``explained_variance`` (of ``V_ij``), plus ``clip_fraction`` with clipping.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MLP, ProbabilisticActor
+        >>> from torchrl_prd import PRDCritic, PRDLoss
+        >>> n_agents, obs_dim, n_actions = 3, 4, 5
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(MLP(obs_dim, n_actions), [("agents", "observation")],
+        ...                      [("agents", "logits")]),
+        ...     in_keys=[("agents", "logits")], out_keys=[("agents", "action")],
+        ...     distribution_class=torch.distributions.Categorical, return_log_prob=True)
+        >>> loss = PRDLoss(actor, PRDCritic(n_agents, obs_dim, n_actions))
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of the input tensordict (``group`` defaults to ``"agents"``).
+
+        Attributes:
+            observation: per-agent observations ``[*B, M, obs]``.
+            action: actions taken ``[*B, M]``.
+            probs: where the loss writes the policy's probabilities for the critic.
+            sample_log_prob: log-probs at collection (read with ``clip_epsilon``).
+            reward: per-agent rewards, read under ``"next"``, ``[*B, M, 1]``.
+            done, terminated: root flags, read under ``"next"``, ``[*B, 1]``.
+            value, attention_weight: the critic's outputs.
+            advantage, value_target: pairwise GAE and TD(λ) targets ``[*B, M, M, 1]``.
+        """
+
+        observation: NestedKey = ("agents", "observation")
+        action: NestedKey = ("agents", "action")
+        probs: NestedKey = ("agents", "probs")
+        sample_log_prob: NestedKey = ("agents", "action_log_prob")
+        reward: NestedKey = ("agents", "reward")
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        value: NestedKey = ("agents", "pairwise_value")
+        attention_weight: NestedKey = ("agents", "attention_weight")
+        advantage: NestedKey = ("agents", "pairwise_advantage")
+        value_target: NestedKey = ("agents", "pairwise_value_target")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = "pairwise_gae"
+    SUPPORTED_VALUE_ESTIMATORS = ("pairwise_gae",)
+    _schedulable_buffers = frozenset({"relevance_threshold", "entropy_coeff", "critic_coeff"})
+
+    actor_network: ProbabilisticTensorDictSequential
+    critic_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    critic_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_critic_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        critic_network: TensorDictModule,
+        *,
+        mode: str = "prd",
+        relevance_threshold: float = 0.01,
+        team_reward: bool = False,
+        clip_epsilon: float | None = None,
+        entropy_coeff: float = 1e-3,
+        critic_coeff: float = 1.0,
+        loss_critic_type: str = "smooth_l1",
+        group: str = "agents",
+        reduction: str = "mean",
+        **kwargs,
+    ):
+        if kwargs:
+            if {"gamma", "lmbda"} & set(kwargs):
+                raise TypeError(
+                    "PRDLoss takes no gamma/lmbda: use loss.make_value_estimator("
+                    "'pairwise_gae', gamma=..., lmbda=..., critic_lmbda=...)"
+                )
+            raise TypeError(f"PRDLoss got unexpected keyword arguments {sorted(kwargs)}")
+        if mode not in PRD_MODES:
+            raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
+        if relevance_threshold < 0:
+            raise ValueError(f"relevance_threshold must be >= 0, got {relevance_threshold}")
+        if clip_epsilon is not None and not clip_epsilon > 0:
+            raise ValueError(f"clip_epsilon must be None or > 0, got {clip_epsilon}")
+        if loss_critic_type not in ("smooth_l1", "l2", "l1"):
+            raise ValueError(
+                f"loss_critic_type must be 'smooth_l1', 'l2' or 'l1', got {loss_critic_type!r}"
+            )
+        super().__init__()
+        self.mode = mode
+        self.team_reward = team_reward
+        self.clip_epsilon = clip_epsilon
+        self.loss_critic_type = loss_critic_type
+        self.reduction = reduction
+        self.group = group
+        self.n_agents = getattr(critic_network, "n_agents", None)
+        self.convert_to_functional(actor_network, "actor_network")
+        self.convert_to_functional(critic_network, "critic_network")
+        self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
+        self.register_coeff_buffer("entropy_coeff", float(entropy_coeff))
+        self.register_coeff_buffer("critic_coeff", float(critic_coeff))
+        if group != "agents":
+            self.set_keys(
+                **{
+                    name: (group, *key[1:])
+                    for name, key in vars(self.default_keys()).items()
+                    if isinstance(key, tuple) and key[0] == "agents"
+                }
+            )
+
+    # -- keys and value estimator ------------------------------------------------------------
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if getattr(self, "_value_estimator", None) is not None:
+            keys = self.tensor_keys
+            self._value_estimator.set_keys(
+                advantage=keys.advantage,
+                value_target=keys.value_target,
+                value=keys.value,
+                attention_weight=keys.attention_weight,
+                reward=keys.reward,
+                done=keys.done,
+                terminated=keys.terminated,
+                action=keys.action,
+                probs=keys.probs,
+            )
+        self._in_keys = None
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is None:
+            return self
+        dispatch_value_estimator(
+            self, value_type, supported=self.SUPPORTED_VALUE_ESTIMATORS, **hp
+        )
+        self._forward_value_estimator_keys()
+        return self
+
+    @property
+    def in_keys(self):
+        if getattr(self, "_in_keys", None) is None:
+            k = self.tensor_keys
+            keys = {*map(unravel_key, self.actor_network.in_keys), k.observation, k.action}
+            next_keys = [*self.actor_network.in_keys, k.observation, k.reward, k.done]
+            keys |= {unravel_key(("next", key)) for key in next_keys + [k.terminated]}
+            if self.clip_epsilon is not None:
+                keys.add(k.sample_log_prob)
+            self._in_keys = sorted(keys, key=str)
+        return self._in_keys
+
+    @property
+    def out_keys(self):
+        keys = ["loss_objective", "loss_critic", "loss_entropy", "entropy"]
+        keys += ["relevance_threshold", "relevant_set_size", "explained_variance"]
+        return keys + (["clip_fraction"] if self.clip_epsilon is not None else [])
+
+    @property
+    @_cache_values
+    def _cached_critic_network_params_detached(self):
+        return self.critic_network_params.detach()
+
+    # -- the pieces of the loss --------------------------------------------------------------
+
+    def _check_agents(self, tensordict: TensorDictBase) -> None:
+        obs = get_checked(
+            tensordict, self.tensor_keys.observation, what="per-agent observations [*B, M, obs]"
+        )
+        if obs.ndim < tensordict.batch_dims + 2:
+            raise ValueError(
+                f"{self.tensor_keys.observation!r} must be [*B, M, obs] with root batch "
+                f"{tuple(tensordict.batch_size)}, got {tuple(obs.shape)}"
+            )
+        if self.n_agents is not None and obs.shape[-2] != self.n_agents:
+            raise ValueError(
+                f"{self.tensor_keys.observation!r} holds {obs.shape[-2]} agents but the critic "
+                f"was built for n_agents={self.n_agents}"
+            )
+
+    def _write_probs(self, tensordict: TensorDictBase):
+        """Write π (detached) at ``s_t`` and ``s_{t+1}`` for the critic; return the dist at ``s_t``."""
+        with self.actor_network_params.to_module(self.actor_network):
+            dist = self.actor_network.get_dist(tensordict)
+            with torch.no_grad():
+                next_dist = self.actor_network.get_dist(tensordict.get("next"))
+        tensordict.set(self.tensor_keys.probs, dist.probs.detach())
+        tensordict.set(unravel_key(("next", self.tensor_keys.probs)), next_dist.probs)
+        return dist
+
+    def credit_gate(self, attention_weight: torch.Tensor) -> torch.Tensor:
+        """``g_ij`` ``[*B, M, M]`` of ``A_i = Σ_j g_ij Â_ij`` for the loss's mode."""
+        w = attention_weight.detach()
+        if self.mode == "prd":
+            return (w > self.relevance_threshold).to(w.dtype)
+        if self.mode == "prd_soft":
+            return w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+        if self.mode == "shared":
+            return torch.ones_like(w)
+        return torch.eye(w.shape[-1], dtype=w.dtype, device=w.device).expand_as(w)
+
+    @torch.no_grad()
+    def relevant_set(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The gate ``g_ij`` ``[*B, M, M]`` the current critic assigns to ``tensordict``'s steps.
+
+        ``[..., i, j] > 0`` means agent j's reward stream is credited to agent i. Useful to
+        compare the learned relevant sets with a task's ground-truth influence graph.
+        """
+        tensordict = tensordict.clone(False)
+        self._check_agents(tensordict)
+        self._write_probs(tensordict)
+        with self._cached_critic_network_params_detached.to_module(self.critic_network):
+            self.critic_network(tensordict)
+        return self.credit_gate(tensordict.get(self.tensor_keys.attention_weight))
+
+    def agent_advantage(
+        self, pairwise_advantage: torch.Tensor, attention_weight: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``A_i = Σ_j g_ij Â_ij`` ``[*B, M, 1]`` and the gate, from ``Â`` ``[*B, M, M, 1]``."""
+        if pairwise_advantage.shape[:-1] != attention_weight.shape:
+            raise ValueError(
+                f"pairwise advantage {tuple(pairwise_advantage.shape)} and attention weights "
+                f"{tuple(attention_weight.shape)} must be [*B, M, M, 1] and [*B, M, M]"
+            )
+        gate = self.credit_gate(attention_weight)
+        return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2), gate
+
+    def loss_critic(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Huber loss of ``V_ij`` against the TD(λ) target, and its explained variance."""
+        target = get_checked(
+            tensordict, self.tensor_keys.value_target, what="pairwise TD(lambda) targets"
+        )
+        with self.critic_network_params.to_module(self.critic_network):
+            value = self.critic_network(tensordict.copy()).get(self.tensor_keys.value)
+        loss = distance_loss(value, target.detach(), loss_function=self.loss_critic_type)
+        return self.critic_coeff * loss, explained_variance(value, target)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = tensordict.clone(False)
+        self._check_agents(tensordict)
+        dist = self._write_probs(tensordict)
+        if tensordict.get(self.tensor_keys.advantage, None) is None:
+            self.value_estimator(tensordict, params=self._cached_critic_network_params_detached)
+        pairwise_advantage = tensordict.get(self.tensor_keys.advantage)
+        weight = get_checked(
+            tensordict, self.tensor_keys.attention_weight, what="critic attention weights"
+        )
+        advantage, gate = self.agent_advantage(pairwise_advantage.detach(), weight)
+
+        action = tensordict.get(self.tensor_keys.action)
+        log_prob = dist.log_prob(action).unsqueeze(-1)  # [*B, M, 1]
+        td_out = TensorDict()
+        if self.clip_epsilon is None:
+            gain = log_prob * advantage
+        else:
+            old_log_prob = get_checked(
+                tensordict, self.tensor_keys.sample_log_prob, what="log-probs at collection"
+            ).reshape(log_prob.shape)
+            ratio = (log_prob - old_log_prob.detach()).exp()
+            clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
+            gain = torch.minimum(ratio * advantage, clipped * advantage)
+            td_out.set("clip_fraction", (clipped != ratio).float().mean())
+        entropy = dist.entropy().unsqueeze(-1)
+        loss_critic, ev = self.loss_critic(tensordict)
+
+        td_out.set("loss_objective", -gain)
+        td_out.set("loss_entropy", -self.entropy_coeff * entropy)
+        td_out.set("loss_critic", loss_critic)
+        td_out = td_out.named_apply(
+            lambda name, value: self._reduce_loss(value, tensordict)
+            if name.startswith("loss_")
+            else value
+        )
+        td_out.set("entropy", entropy.detach().mean())
+        td_out.set("relevance_threshold", self.relevance_threshold.detach().clone())
+        td_out.set("relevant_set_size", gate.sum(-1).mean())
+        td_out.set("explained_variance", ev)
+        return td_out
+
