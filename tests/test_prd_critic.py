@@ -113,3 +113,18 @@ def test_bad_inputs_name_what_is_wrong():
         critic(bad_action)
     with pytest.raises(ValueError, match="must be positive"):
         PRDCritic(0, OBS, A)
+
+
+def test_chunked_pair_head_matches_one_shot_values_and_gradients():
+    torch.manual_seed(2)
+    td = critic_input((3, 4))
+    results = []
+    for chunk in (M * M * 128 * 100, M * M * 128):  # one chunk vs one row per chunk
+        torch.manual_seed(3)
+        critic = PRDCritic(M, OBS, A, pair_chunk_elements=chunk)
+        value = critic(td.clone())["agents", "pairwise_value"]
+        (value**2).sum().backward()
+        results.append((value, [p.grad.clone() for p in critic.parameters()]))
+    torch.testing.assert_close(results[0][0], results[1][0])
+    for g0, g1 in zip(results[0][1], results[1][1]):
+        torch.testing.assert_close(g0, g1)

@@ -22,6 +22,7 @@ import math
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from torchrl_prd.objectives.utils import onehot_actions
 
@@ -39,7 +40,9 @@ class PRDCriticNet(nn.Module):
     Keyword Args:
         embed_dim (int): width d of embeddings, keys, queries and values. Defaults to 128.
         hidden_dim (int): width of the output MLP's hidden layer. Defaults to 128.
-        activation_class (type): activation of every MLP. Defaults to ``nn.LeakyReLU``.
+        activation_class (type): activation of every MLP (parameter-free). Defaults to
+            ``nn.LeakyReLU``.
+        pair_chunk_elements (int): most elements of the per-pair hidden layer built at once.
     """
 
     def __init__(
@@ -51,6 +54,7 @@ class PRDCriticNet(nn.Module):
         embed_dim: int = 128,
         hidden_dim: int = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
+        pair_chunk_elements: int = 2**20,
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -62,6 +66,7 @@ class PRDCriticNet(nn.Module):
         self.observation_dim = observation_dim
         self.n_actions = n_actions
         self.embed_dim = embed_dim
+        self.pair_chunk_elements = pair_chunk_elements
         self.state_embed = nn.Sequential(nn.Linear(observation_dim, embed_dim), activation_class())
         self.key = nn.Linear(embed_dim, embed_dim, bias=False)
         self.query = nn.Linear(embed_dim, embed_dim, bias=False)
@@ -76,6 +81,28 @@ class PRDCriticNet(nn.Module):
         """``W[..., k, j] = w_kj``: softmax over k (dim -2) of ``q_j · κ_k / sqrt(d)``."""
         scores = self.key(embedding) @ self.query(embedding).transpose(-1, -2)
         return torch.softmax(scores / math.sqrt(self.embed_dim), dim=-2)
+
+    def _pair_values(self, per_column, per_agent, weight, activation, last) -> torch.Tensor:
+        """``V_ij = last(act(per_column_j + w_ij · per_agent_i)))`` ``[*B, M, M, 1]``, in chunks.
+
+        The ``[rows, M, M, H]`` hidden layer is the only per-pair tensor. It is built for at
+        most ``pair_chunk_elements`` elements at a time and, when gradients are on,
+        checkpointed (recomputed in backward), so memory stays bounded for large batches.
+        """
+        batch_shape, M, H = per_column.shape[:-2], per_column.shape[-2], per_column.shape[-1]
+        rows = max(1, self.pair_chunk_elements // (M * M * H))
+        chunks = zip(
+            per_column.reshape(-1, M, H).split(rows),
+            per_agent.reshape(-1, M, H).split(rows),
+            weight.reshape(-1, M, M).split(rows),
+        )
+        # weights are passed explicitly: a recomputation must not depend on module state
+        args = (activation, last.weight, last.bias)
+        if torch.is_grad_enabled():
+            out = [checkpoint(_pair_head, *chunk, *args, use_reentrant=False) for chunk in chunks]
+        else:
+            out = [_pair_head(*chunk, *args) for chunk in chunks]
+        return torch.cat(out).reshape(*batch_shape, M, M, 1)
 
     def forward(
         self, observation: torch.Tensor, action: torch.Tensor, probs: torch.Tensor
@@ -100,11 +127,19 @@ class PRDCriticNet(nn.Module):
         u_act = self.attention_value(torch.cat([embedding, action], -1))  # [*B, M, d]
         u_pol = self.attention_value(torch.cat([embedding, probs.to(embedding.dtype)], -1))
         column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
-        # swap agent i's own action for its policy in every column j
-        hidden = column.unsqueeze(-3) + weight.unsqueeze(-1) * (u_pol - u_act).unsqueeze(-2)
-        reward_agent = embedding.unsqueeze(-3).expand_as(hidden)  # e_j along [..., i, j, :]
-        value = self.head(torch.cat([hidden, reward_agent], -1))  # [*B, M(i), M(j), 1]
+        # g's first layer is linear, so apply it before expanding to pairs:
+        # W [h_ij, e_j] = (W_h column_j + W_e e_j) + w_ij · W_h (u_i^pol − u_i^act)
+        first, activation, last = self.head
+        w_h, w_e = first.weight.split(self.embed_dim, dim=-1)
+        per_column = column @ w_h.T + embedding @ w_e.T + first.bias  # [*B, M(j), H]
+        per_agent = (u_pol - u_act) @ w_h.T  # [*B, M(i), H]
+        value = self._pair_values(per_column, per_agent, weight, activation, last)
         return value, weight
+
+
+def _pair_head(per_column, per_agent, weight, activation, last_weight, last_bias):
+    hidden = torch.addcmul(per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2))
+    return nn.functional.linear(activation(hidden), last_weight, last_bias)
 
 
 class PRDCritic(TensorDictModule):
@@ -131,7 +166,9 @@ class PRDCritic(TensorDictModule):
     Keyword Args:
         embed_dim (int): embedding width d (paper: 128).
         hidden_dim (int): hidden width of the output MLP.
-        activation_class (type): MLP activation.
+        activation_class (type): MLP activation (parameter-free).
+        pair_chunk_elements (int): most elements of the per-pair hidden layer built at once
+            (bounds memory on large batches).
         group (str): the agent group key. Defaults to ``"agents"``.
 
     Examples:
@@ -155,6 +192,7 @@ class PRDCritic(TensorDictModule):
         embed_dim: int = 128,
         hidden_dim: int = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
+        pair_chunk_elements: int = 2**20,
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -164,6 +202,7 @@ class PRDCritic(TensorDictModule):
             embed_dim=embed_dim,
             hidden_dim=hidden_dim,
             activation_class=activation_class,
+            pair_chunk_elements=pair_chunk_elements,
         )
         super().__init__(
             net,

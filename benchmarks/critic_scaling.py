@@ -1,0 +1,168 @@
+"""PRDCritic vs the research code's materialised critic: forward+backward time and peak memory.
+
+The research critic builds one attention output per acting agent i, i.e. a
+``[T, M(i), M(k), M(j), d]`` product before summing over k: O(M³·d) memory. ``PRDCritic``
+computes the same ``V_ij`` in O(M²·d). Both run here with the same weights (checked to agree)
+on one episode (T = 50). Each measurement runs in a fresh subprocess so that its peak resident
+memory (``VmHWM`` after a warm-up call and a peak reset, minus the memory before the call) is its own.
+
+    python benchmarks/critic_scaling.py              # M = 8, 30, 64 (+128 for PRDCritic)
+    python benchmarks/critic_scaling.py --agents 8 30 --repeats 3
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import subprocess
+import sys
+import time
+
+import torch
+
+from torchrl_prd import PRDCritic
+
+OBS_DIM, N_ACTIONS, T = 8, 5, 50
+
+
+def naive_forward(net, obs, action, probs):
+    """The research formulation: materialise ``w_kj · u_k^{(i)}`` for every (i, k, j)."""
+    e = net.state_embed(obs)
+    w = net.attention(e)  # [T, M(k), M(j)]
+    M = obs.shape[-2]
+    u_act = net.attention_value(torch.cat([e, action], -1))
+    u_pol = net.attention_value(torch.cat([e, probs], -1))
+    is_i = torch.eye(M, dtype=torch.bool).view(1, M, M, 1)  # [1, M(i), M(k), 1]
+    u = torch.where(is_i, u_pol.unsqueeze(-3), u_act.unsqueeze(-3))  # [T, M(i), M(k), d]
+    weighted = w.unsqueeze(-3).unsqueeze(-1) * u.unsqueeze(-2)  # [T, M(i), M(k), M(j), d]
+    hidden = weighted.sum(-3)  # [T, M(i), M(j), d]
+    reward_agent = e.unsqueeze(-3).expand_as(hidden)
+    return net.head(torch.cat([hidden, reward_agent], -1))
+
+
+def inputs(M: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(T, M, OBS_DIM, generator=g)
+    action = torch.nn.functional.one_hot(torch.randint(N_ACTIONS, (T, M), generator=g), N_ACTIONS)
+    probs = torch.softmax(torch.randn(T, M, N_ACTIONS, generator=g), -1)
+    return obs, action.float(), probs
+
+
+def run_one(impl: str, M: int, repeats: int) -> dict:
+    """Time forward+backward of one implementation; report its peak memory in MiB."""
+    torch.manual_seed(0)
+    net = PRDCritic(M, OBS_DIM, N_ACTIONS).module
+    obs, action, probs = inputs(M)
+    forward = net if impl == "prd" else (lambda *x: naive_forward(net, *x))
+
+    def step():
+        out = forward(obs, action, probs)
+        value = out[0] if isinstance(out, tuple) else out
+        value.sum().backward()
+
+    step()  # warm-up: loads kernels and thread pools, which are nobody's peak
+    net.zero_grad(set_to_none=True)
+    gc.collect()
+    _reset_peak_rss()
+    base_rss = _rss_mib()
+    step()
+    peak = _peak_rss_mib() - base_rss
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return {"time_s": min(times), "peak_mib": max(peak, 0.0)}
+
+
+def _status_mib(field: str) -> float:
+    with open("/proc/self/status") as f:
+        line = next(line for line in f if line.startswith(field + ":"))
+    return int(line.split()[1]) / 1024
+
+
+def _rss_mib() -> float:
+    return _status_mib("VmRSS")
+
+
+def _peak_rss_mib() -> float:
+    return _status_mib("VmHWM")
+
+
+def _reset_peak_rss() -> None:
+    """Linux: writing 5 to clear_refs resets the peak resident set size (VmHWM)."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
+def check_agreement(M: int) -> float:
+    torch.manual_seed(0)
+    net = PRDCritic(M, OBS_DIM, N_ACTIONS).module
+    obs, action, probs = inputs(M)
+    with torch.no_grad():
+        return (net(obs, action, probs)[0] - naive_forward(net, obs, action, probs)).abs().max().item()
+
+
+def naive_bytes(M: int, d: int = 128) -> int:
+    """Peak of the naive form, about two [T, M, M, M, d] tensors (1.4 GiB measured at M = 30)."""
+    return 2 * T * M**3 * d * 4
+
+
+def available_bytes() -> int:
+    with open("/proc/meminfo") as f:
+        info = dict(line.split(":", 1) for line in f)
+    return int(info["MemAvailable"].split()[0]) * 1024
+
+
+def measure(impl: str, M: int, repeats: int) -> dict | None:
+    proc = subprocess.run(
+        [sys.executable, __file__, "--single", impl, str(M), "--repeats", str(repeats)],
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:  # e.g. killed for memory
+        return None
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, nargs="+", default=[8, 30, 64])
+    parser.add_argument("--prd-only-agents", type=int, nargs="*", default=[128])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--single", nargs=2, metavar=("IMPL", "M"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.single:
+        print(json.dumps(run_one(args.single[0], int(args.single[1]), args.repeats)))
+        return
+
+    torch.set_num_threads(torch.get_num_threads())
+    print(f"PRDCritic vs naive [T, M, M, M, d] critic; T={T}, d=128, obs={OBS_DIM}, A={N_ACTIONS}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; fwd+bwd, best of {args.repeats}")
+    header = (
+        f"{'M':>4} | {'max |ΔV|':>9} | {'PRD ms':>9} | {'naive ms':>9} | {'speed-up':>8} | "
+        f"{'PRD MiB':>8} | {'naive MiB':>9} | {'mem ratio':>9}"
+    )
+    print(header)
+    print("-" * len(header))
+    for M in [*args.agents, *args.prd_only_agents]:
+        prd = measure("prd", M, args.repeats)
+        naive = None
+        if M in args.agents:
+            if naive_bytes(M) < 0.8 * available_bytes():
+                naive = measure("naive", M, args.repeats)
+            else:
+                print(f"  (naive at M={M} skipped: needs ~{naive_bytes(M) / 2**30:.0f} GiB)")
+        diff = f"{check_agreement(M):9.1e}" if M in args.agents and M <= 30 else f"{'—':>9}"
+        naive_ms = f"{naive['time_s'] * 1e3:9.1f}" if naive else f"{'—':>9}"
+        naive_mib = f"{naive['peak_mib']:9.0f}" if naive else f"{'—':>9}"
+        speed = f"{naive['time_s'] / prd['time_s']:7.1f}×" if naive else f"{'—':>8}"
+        mem = f"{naive['peak_mib'] / max(prd['peak_mib'], 1e-3):8.1f}×" if naive else f"{'—':>9}"
+        print(
+            f"{M:>4} | {diff} | {prd['time_s'] * 1e3:9.1f} | {naive_ms} | {speed} | "
+            f"{prd['peak_mib']:8.0f} | {naive_mib} | {mem}"
+        )
+
+
+if __name__ == "__main__":
+    main()
