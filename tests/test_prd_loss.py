@@ -246,6 +246,17 @@ def test_threshold_changes_the_relevant_set():
     loss.relevance_threshold = 0.0
     assert loss(td)["relevant_set_size"] == M  # ε = 0 is Shared-AC
     loss.relevance_threshold = 0.45
-    torch.testing.assert_close(
-        loss.relevant_set(td)[0, 0], (W > 0.45).float()
-    )
+    assert torch.equal(loss.relevant_set(td)[0, 0], W > 0.45)
+    assert torch.equal(loss.relevant_set(td, threshold=0.1)[1, 3], W > 0.1)
+
+
+def test_precomputed_advantage_is_reused_by_forward():
+    loss = build_loss("shared")
+    td = make_batch((2, 5), M, OBS, A)
+    with_adv = loss.compute_advantage(td)
+    assert ("agents", "pairwise_advantage") not in td.keys(True, True)
+    expected = loss(td)["loss_objective"]
+    scaled = with_adv.clone(False)
+    scaled["agents", "pairwise_advantage"] = 2 * with_adv["agents", "pairwise_advantage"]
+    torch.testing.assert_close(loss(with_adv)["loss_objective"], expected)
+    torch.testing.assert_close(loss(scaled)["loss_objective"], 2 * expected)

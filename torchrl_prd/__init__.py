@@ -1,7 +1,30 @@
-"""torchrl_prd: Partial Reward Decoupling and COMA credit assignment for TorchRL."""
-from torchrl_prd.modules import PRDCritic
-from torchrl_prd.objectives import LinearSchedule, PairwiseGAE, PRDLoss
+"""torchrl_prd: Partial Reward Decoupling and COMA credit assignment for TorchRL.
+
+Losses (:class:`PRDLoss`, :class:`COMALoss`, :class:`COMAIndivLoss`), the critics they need
+(:class:`PRDCritic`, :class:`COMACritic`, :class:`COMAIndivCritic`), and the paper's tasks as
+VMAS environments (:mod:`torchrl_prd.envs`).
+"""
+from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
+from torchrl_prd.objectives import (
+    COMAIndivLoss,
+    COMALoss,
+    COMATDLambdaEstimator,
+    LinearSchedule,
+    PairwiseGAE,
+    PRDLoss,
+)
 
 __version__ = "0.1.0"
 
-__all__ = ["PRDCritic", "PRDLoss", "PairwiseGAE", "LinearSchedule"]
+__all__ = [
+    "COMACritic",
+    "COMAIndivCritic",
+    "COMAIndivLoss",
+    "COMALoss",
+    "COMATDLambdaEstimator",
+    "LinearSchedule",
+    "PRDCritic",
+    "PRDLoss",
+    "PairwiseGAE",
+    "make_prd_actor",
+]

@@ -1,4 +1,13 @@
 """Critics and actor helpers."""
+from torchrl_prd.modules.actor import make_prd_actor, OwnFirstObservations
+from torchrl_prd.modules.coma_critic import COMACritic, COMAIndivCritic
 from torchrl_prd.modules.prd_critic import PRDCritic, PRDCriticNet
 
-__all__ = ["PRDCritic", "PRDCriticNet"]
+__all__ = [
+    "COMACritic",
+    "COMAIndivCritic",
+    "OwnFirstObservations",
+    "PRDCritic",
+    "PRDCriticNet",
+    "make_prd_actor",
+]

@@ -29,32 +29,14 @@ from torchrl_prd.objectives.utils import onehot_actions
 __all__ = ["COMACritic", "COMAIndivCritic"]
 
 
-def _as_onehot(
-    action: torch.Tensor, n_actions: int, *, batch_shape: torch.Size, key: NestedKey
-) -> torch.Tensor:
-    """Categorical, integer/bool one-hot or float (possibly soft) actions as float ``[*B, M, A]``.
-
-    Float inputs pass through unchanged so that a policy's probabilities can stand in for an
-    action (the TD bootstrap at truncations does this).
-    """
-    if (
-        not action.is_floating_point()
-        and n_actions > 1
-        and action.shape == tuple(batch_shape) + (n_actions,)
-    ):
-        # An integer / bool one-hot spec (torchrl's OneHot) rather than a categorical index.
-        action = action.float()
-    return onehot_actions(action, n_actions, batch_shape=batch_shape, key=key)
-
-
 class _CounterfactualQNet(nn.Module):
     """Shared MLP ``[state, a^{-i}, onehot(i)] -> n_heads x A`` values, one row per agent ``i``."""
 
     def __init__(
         self,
         n_agents: int,
-        n_actions: int,
         observation_dim: int,
+        n_actions: int,
         n_heads: int,
         *,
         num_cells: Sequence[int],
@@ -99,7 +81,7 @@ class _CounterfactualQNet(nn.Module):
                 )
             )
         batch = observation.shape[:-2]
-        action = _as_onehot(action, A, batch_shape=observation.shape[:-1], key=self._action_key)
+        action = onehot_actions(action, A, batch_shape=observation.shape[:-1], key=self._action_key)
         action = action.to(observation.dtype)
         state = observation.flatten(-2).unsqueeze(-2).expand(*batch, M, M * O)
         # [*B, 1, M_k, A] * [M_i, M_k, 1] -> [*B, M_i, M_k, A]: row i holds a^{-i}.
@@ -112,7 +94,7 @@ class _CounterfactualQNet(nn.Module):
 
 
 class COMACritic(TensorDictModule):
-    """COMA's counterfactual team critic: ``Q(s, (a^{-i}, b))`` for every agent ``i`` and action ``b``.
+    """COMA's counterfactual team critic: ``Q(s, (a^{-i}, b))`` for every agent ``i``, action ``b``.
 
     The input of row ``i`` is the state (every agent's observation, concatenated), the one-hot
     actions of the other agents (agent ``i``'s block zeroed) and agent ``i``'s one-hot id; a
@@ -122,8 +104,8 @@ class COMACritic(TensorDictModule):
 
     Args:
         n_agents (int): number of agents ``M``.
-        n_actions (int): number of discrete actions ``A`` per agent.
         observation_dim (int): size of one agent's observation.
+        n_actions (int): number of discrete actions ``A`` per agent.
 
     Keyword Args:
         group (NestedKey, optional): the agents' group key. Defaults to ``"agents"``.
@@ -151,8 +133,8 @@ class COMACritic(TensorDictModule):
     def __init__(
         self,
         n_agents: int,
-        n_actions: int,
         observation_dim: int,
+        n_actions: int,
         *,
         group: NestedKey = "agents",
         observation_key: NestedKey | None = None,
@@ -168,8 +150,8 @@ class COMACritic(TensorDictModule):
         out_key = out_key or group + ("action_value",)
         net = _CounterfactualQNet(
             n_agents,
-            n_actions,
             observation_dim,
+            n_actions,
             n_heads=n_agents if self._n_heads_per_agent else 1,
             num_cells=num_cells,
             activation_class=activation_class,

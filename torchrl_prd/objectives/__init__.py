@@ -1,6 +1,15 @@
 """Losses, value estimators and schedules."""
+from torchrl_prd.objectives.coma import COMAIndivLoss, COMALoss, COMATDLambdaEstimator
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE
 from torchrl_prd.objectives.prd import PRD_MODES, PRDLoss
 from torchrl_prd.objectives.schedules import LinearSchedule
 
-__all__ = ["PRDLoss", "PRD_MODES", "PairwiseGAE", "LinearSchedule"]
+__all__ = [
+    "COMAIndivLoss",
+    "COMALoss",
+    "COMATDLambdaEstimator",
+    "LinearSchedule",
+    "PRDLoss",
+    "PRD_MODES",
+    "PairwiseGAE",
+]

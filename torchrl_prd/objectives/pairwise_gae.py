@@ -95,8 +95,9 @@ class PairwiseGAE(ValueEstimatorBase):
         return super().for_loss(loss_module, **hyperparams)
 
     def _critic(self, td: TensorDictBase, params: TensorDictBase | None) -> TensorDictBase:
+        # preserve_module_state=False: plain (detached) tensors stay plain tensors
         ctx = hold_out_net(self.value_network) if params is None else params.to_module(
-            self.value_network
+            self.value_network, preserve_module_state=False
         )
         with ctx:
             return self.value_network(td)

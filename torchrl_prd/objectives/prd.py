@@ -14,7 +14,7 @@ from torchrl.objectives.utils import (
     distance_loss,
 )
 
-from torchrl_prd.objectives.pairwise_gae import PairwiseGAE
+from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.utils import explained_variance, get_checked
 
 __all__ = ["PRDLoss", "PRD_MODES"]
@@ -273,18 +273,37 @@ class PRDLoss(LossModule):
         return torch.eye(w.shape[-1], dtype=w.dtype, device=w.device).expand_as(w)
 
     @torch.no_grad()
-    def relevant_set(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The gate ``g_ij`` ``[*B, M, M]`` the current critic assigns to ``tensordict``'s steps.
+    def compute_advantage(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A shallow copy of ``tensordict`` with pairwise advantages, targets and attention.
 
-        ``[..., i, j] > 0`` means agent j's reward stream is credited to agent i. Useful to
-        compare the learned relevant sets with a task's ground-truth influence graph.
+        :meth:`forward` reuses an advantage it finds, so several epochs on one batch (PPO
+        style) keep the advantages of the critic that was current at collection.
         """
         tensordict = tensordict.clone(False)
         self._check_agents(tensordict)
         self._write_probs(tensordict)
-        with self._cached_critic_network_params_detached.to_module(self.critic_network):
+        self.value_estimator(tensordict, params=self._cached_critic_network_params_detached)
+        return tensordict
+
+    @torch.no_grad()
+    def relevant_set(
+        self, tensordict: TensorDictBase, threshold: float | None = None
+    ) -> torch.Tensor:
+        """The learned relevant sets ``w_ij > ε`` (bool ``[*B, M, M]``) on ``tensordict``'s steps.
+
+        ``[..., i, j]`` true means the current critic puts agent j's reward stream in agent i's
+        relevant set; ``threshold`` defaults to the loss's current ε. This is PRD's set in every
+        mode (only ``"prd"`` trains with it), for comparison with a task's influence graph.
+        """
+        tensordict = tensordict.clone(False)
+        self._check_agents(tensordict)
+        self._write_probs(tensordict)
+        with self._cached_critic_network_params_detached.to_module(
+            self.critic_network, preserve_module_state=False
+        ):
             self.critic_network(tensordict)
-        return self.credit_gate(tensordict.get(self.tensor_keys.attention_weight))
+        weight = tensordict.get(self.tensor_keys.attention_weight)
+        return weight > (self.relevance_threshold if threshold is None else threshold)
 
     def agent_advantage(
         self, pairwise_advantage: torch.Tensor, attention_weight: torch.Tensor

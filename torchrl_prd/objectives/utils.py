@@ -37,10 +37,14 @@ def explained_variance(prediction: torch.Tensor, target: torch.Tensor) -> torch.
 def onehot_actions(
     action: torch.Tensor, n_actions: int, *, batch_shape: torch.Size, key: NestedKey
 ) -> torch.Tensor:
-    """Categorical ``[*B, M]`` int or one-hot ``[*B, M, A]`` actions as float one-hot ``[*B, M, A]``.
+    """Actions as float ``[*B, M, A]``: categorical ``[*B, M]`` ints, int/bool one-hot, or floats.
 
-    ``batch_shape`` is ``[*B, M]``; anything else raises an error naming ``key``.
+    Float inputs pass through unchanged, so a policy's probabilities can stand in for an action
+    not taken (the TD bootstrap at truncations does this). ``batch_shape`` is ``[*B, M]``;
+    anything else raises an error naming ``key``.
     """
+    if not action.is_floating_point() and action.shape == tuple(batch_shape) + (n_actions,):
+        action = action.float()  # an integer / bool one-hot spec (TorchRL's OneHot)
     if not action.is_floating_point():
         if action.shape == batch_shape + (1,):
             action = action.squeeze(-1)

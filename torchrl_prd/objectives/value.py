@@ -10,9 +10,15 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives.value.functional import (
+    generalized_advantage_estimate,
+    td_lambda_return_estimate,
     vec_generalized_advantage_estimate,
     vec_td_lambda_return_estimate,
 )
+
+# TorchRL's vectorised forms build a geometric series in γλ and fail when it underflows
+# (γλ < 1e-7, e.g. λ = 0); the loop forms compute the same quantity there.
+_MIN_VECTORISED_GAMMA_LAMBDA = 1e-7
 
 __all__ = [
     "time_dim_of",
@@ -87,9 +93,12 @@ def gae(
     reward = expand_as_value(reward, value, "reward")
     done = expand_as_value(done, value, "done")
     terminated = expand_as_value(terminated, value, "terminated")
-    advantage, _ = vec_generalized_advantage_estimate(
-        gamma, lmbda, value, next_value, reward, done, terminated, time_dim=time_dim
+    fn = (
+        vec_generalized_advantage_estimate
+        if gamma * lmbda >= _MIN_VECTORISED_GAMMA_LAMBDA
+        else generalized_advantage_estimate
     )
+    advantage, _ = fn(gamma, lmbda, value, next_value, reward, done, terminated, time_dim=time_dim)
     return advantage
 
 
@@ -107,9 +116,12 @@ def td_lambda_return(
     reward = expand_as_value(reward, next_value, "reward")
     done = expand_as_value(done, next_value, "done")
     terminated = expand_as_value(terminated, next_value, "terminated")
-    return vec_td_lambda_return_estimate(
-        gamma, lmbda, next_value, reward, done, terminated, time_dim=time_dim
+    fn = (
+        vec_td_lambda_return_estimate
+        if gamma * lmbda >= _MIN_VECTORISED_GAMMA_LAMBDA
+        else td_lambda_return_estimate
     )
+    return fn(gamma, lmbda, next_value, reward, done, terminated, time_dim=time_dim)
 
 
 def shift_to_next(x: torch.Tensor, time_dim: int) -> tuple[torch.Tensor, torch.Tensor]:

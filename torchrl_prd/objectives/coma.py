@@ -1,0 +1,714 @@
+"""COMA and COMA-indiv as TorchRL losses (Foerster et al., AAAI 2018; Freed et al., RA-L 2022).
+
+COMA's policy gradient (paper eqs. 7-8) weights ``∇ log π_i(a_i)`` by a counterfactual advantage
+
+    A_i = Q(s, a) − Σ_b π_i(b) Q(s, (a^{-i}, b)),
+
+the value of the joint action minus its expectation over agent ``i``'s own action, everybody
+else's action held fixed. COMA-indiv (paper §V-C) keeps one Q per reward stream ``j`` and sums
+the per-stream advantages:
+
+    A_i = Σ_j [Q_j(s, a) − Σ_b π_i(b) Q_j(s, (a^{-i}, b))].
+
+Both critics are regressed on TD(λ) targets (λ = 0.8, γ = 0.99 by default, as in COMA's
+reference code) built from a **target** critic, see :class:`COMATDLambdaEstimator`.
+
+Layouts: ``Q`` is ``[*B, M, A]`` (COMA, ``[..., i, b]``) or ``[*B, M, M, A]`` (COMA-indiv,
+``[..., i, j, b]``, ``i`` acting agent, ``j`` reward stream). Every helper below takes an
+``individual`` flag and otherwise runs the same code for both.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch, ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import (
+    _GAMMA_LMBDA_DEPREC_ERROR,
+    _maybe_add_or_extend_key,
+    dispatch_value_estimator,
+    distance_loss,
+    register_value_estimator,
+)
+from torchrl.objectives.value import ValueEstimatorBase
+
+from torchrl_prd.objectives.utils import explained_variance, get_checked, onehot_actions
+from torchrl_prd.objectives.value import (
+    bootstrap_action_input,
+    td_lambda_return,
+    time_dim_of,
+)
+
+__all__ = [
+    "COMALoss",
+    "COMAIndivLoss",
+    "COMATDLambdaEstimator",
+    "expected_action_value",
+    "counterfactual_advantage",
+]
+
+COMA_TD_LAMBDA = "coma_td_lambda"
+
+
+# ---------------------------------------------------------------------------------------------
+# The maths, shared by both losses and the estimator
+# ---------------------------------------------------------------------------------------------
+def expected_action_value(
+    action_value: torch.Tensor, weights: torch.Tensor, *, individual: bool
+) -> torch.Tensor:
+    """``Σ_b w_i(b) Q[..., i, (j,) b]``: the value of agent ``i`` playing the (soft) action ``w_i``.
+
+    With ``w_i = onehot(a_i)`` this is the taken-action value ``Q(s, a)``; with ``w_i = π_i`` it
+    is COMA's counterfactual baseline.
+
+    Args:
+        action_value: ``[*B, M, A]`` (COMA) or ``[*B, M, M, A]`` (COMA-indiv).
+        weights: ``[*B, M, A]``, indexed by the acting agent ``i``.
+        individual: whether ``action_value`` has the reward-stream dim ``j``.
+
+    Returns:
+        ``[*B, M, 1]`` or ``[*B, M, M, 1]``.
+    """
+    if individual:
+        weights = weights.unsqueeze(-2)  # broadcast agent i's weights over the streams j
+    return (weights * action_value).sum(-1, keepdim=True)
+
+
+def counterfactual_advantage(
+    action_value: torch.Tensor,
+    probs: torch.Tensor,
+    action_onehot: torch.Tensor,
+    *,
+    individual: bool,
+) -> torch.Tensor:
+    """COMA's ``A_i = Q(s, a) − Σ_b π_i(b) Q(s, (a^{-i}, b))`` (summed over ``j`` for COMA-indiv).
+
+    Returns ``[*B, M, 1]``.
+    """
+    taken = expected_action_value(action_value, action_onehot, individual=individual)
+    baseline = expected_action_value(action_value, probs, individual=individual)
+    advantage = taken - baseline
+    if individual:
+        advantage = advantage.sum(-2)  # Σ_j over reward streams: [*B, M_i, M_j, 1] -> [*B, M_i, 1]
+    return advantage
+
+
+def _check_action_value(
+    action_value: torch.Tensor, batch_shape: torch.Size, n_agents: int, n_actions: int, *,
+    individual: bool, key: NestedKey,
+) -> torch.Tensor:
+    expected = tuple(batch_shape) + (n_agents,) * (2 if individual else 1) + (n_actions,)
+    if action_value.shape != expected:
+        layout = "[*B, M, M, A]" if individual else "[*B, M, A]"
+        raise ValueError(
+            f"critic output {key!r} must be {layout} = {expected} (n_agents={n_agents}, "
+            f"n_actions={n_actions} from the data and the policy), got "
+            f"{tuple(action_value.shape)}. Check the critic's n_agents/n_actions"
+            + (" and that it is a COMA-indiv critic (one head per reward stream)."
+               if individual else ".")
+        )
+    return action_value
+
+
+def _next(key: NestedKey) -> NestedKey:
+    return unravel_key(("next", key))
+
+
+def _root_flag(tensordict: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+    flag = get_checked(tensordict, key, what=what)
+    batch = tensordict.batch_size
+    if flag.shape == batch:
+        flag = flag.unsqueeze(-1)
+    if flag.shape != batch + (1,):
+        raise ValueError(
+            f"{key!r} must be a root flag of shape {tuple(batch + (1,))}, got {tuple(flag.shape)}"
+        )
+    return flag.bool()
+
+
+# ---------------------------------------------------------------------------------------------
+# Value estimator
+# ---------------------------------------------------------------------------------------------
+@register_value_estimator(COMA_TD_LAMBDA, default_kwargs={"gamma": 0.99, "lmbda": 0.8})
+class COMATDLambdaEstimator(ValueEstimatorBase):
+    """TD(λ) targets for counterfactual Q critics, and the COMA advantage.
+
+    The target of ``Q(s_t, a_t)`` (row ``i``, stream ``j`` for COMA-indiv) is the λ-return
+
+        G_t = r_t + γ (1 − term_t) [(1 − λ) Q̄(s_{t+1}, a_{t+1}) + λ G_{t+1}]
+
+    with ``Q̄`` the **target** critic and ``r`` the team reward (COMA: the sum of
+    ``("next", reward)`` over agents, or a root ``[*B, 1]`` reward) or agent ``j``'s reward
+    (COMA-indiv). Time runs along the root batch's time dim (:func:`time_dim_of`), for any
+    ``[*B, T]``. Termination stops the bootstrap; a truncation or the batch's last step
+    bootstraps from ``Q̄(s_{t+1}, ·)`` with the joint action ``ã_{t+1}`` from
+    :func:`bootstrap_action_input`: the taken ``a_{t+1}`` where the next row continues the
+    trajectory, else the policy's probabilities ``π(s_{t+1})``. Since the critics take one-hot
+    (float) actions, ``Σ_b ã_{t+1,i}(b) Q̄_i(s_{t+1}, (ã^{-i}_{t+1}, b))`` is then the taken-action
+    value or the policy expectation, with one critic call.
+
+    The estimator reads the policy's probabilities under ``probs`` at the root and under
+    ``"next"``; :class:`COMALoss` writes them there (detached) before calling it.
+
+    Keyword Args:
+        gamma (float): discount. Defaults to ``0.99`` through the registry.
+        lmbda (float): λ. Defaults to ``0.8`` through the registry.
+        value_network (TensorDictModule): the counterfactual critic.
+        individual (bool): ``True`` for a COMA-indiv ``[*B, M, M, A]`` critic. Defaults to
+            ``False``.
+        time_dim (int, optional): the root batch's time dim; defaults to :func:`time_dim_of`.
+        device (torch.device, optional): buffer device.
+
+    Examples:
+        >>> loss = COMALoss(actor, critic)
+        >>> loss.make_value_estimator("coma_td_lambda", gamma=0.95, lmbda=0.9)
+        >>> isinstance(loss.value_estimator, COMATDLambdaEstimator)
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of the estimator (reward/done/terminated are read under ``"next"``).
+
+        Attributes:
+            advantage (NestedKey): written COMA advantage ``[*B, M, 1]``.
+                Defaults to ``("agents", "advantage")``.
+            value_target (NestedKey): written TD(λ) targets ``[*B, M, 1]`` /
+                ``[*B, M, M, 1]``. Defaults to ``("agents", "value_target")``.
+            value (NestedKey): the critic's output. Defaults to ``("agents", "action_value")``.
+            action (NestedKey): the taken actions, also the critic's action input.
+                Defaults to ``("agents", "action")``.
+            probs (NestedKey): the policy's probabilities. Defaults to ``("agents", "probs")``.
+            reward (NestedKey): Defaults to ``("agents", "reward")``.
+            done (NestedKey): Defaults to ``"done"``.
+            terminated (NestedKey): Defaults to ``"terminated"``.
+        """
+
+        advantage: NestedKey = ("agents", "advantage")
+        value_target: NestedKey = ("agents", "value_target")
+        value: NestedKey = ("agents", "action_value")
+        action: NestedKey = ("agents", "action")
+        probs: NestedKey = ("agents", "probs")
+        reward: NestedKey = ("agents", "reward")
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    value_network: TensorDictModule
+
+    @classmethod
+    def for_loss(cls, loss_module, **hyperparams):
+        hyperparams.setdefault("value_network", loss_module.critic_network)
+        hyperparams.setdefault("individual", loss_module._individual)
+        return cls(**hyperparams)
+
+    def __init__(
+        self,
+        *,
+        gamma: float | torch.Tensor,
+        lmbda: float | torch.Tensor,
+        value_network: TensorDictModule,
+        individual: bool = False,
+        time_dim: int | None = None,
+        device: torch.device | None = None,
+    ) -> None:
+        super().__init__(value_network=value_network, device=device)
+        self.register_buffer("gamma", torch.tensor(gamma, device=self._device))
+        self.register_buffer("lmbda", torch.tensor(lmbda, device=self._device))
+        self.individual = individual
+        self.time_dim = time_dim
+
+    @property
+    def in_keys(self):
+        keys = list(self.value_network.in_keys)
+        keys += [self.tensor_keys.action, self.tensor_keys.probs, ("next", self.tensor_keys.probs)]
+        keys += [("next", k) for k in self.value_network.in_keys if k != self.tensor_keys.action]
+        keys += [("next", self.tensor_keys.reward), ("next", self.tensor_keys.done),
+                 ("next", self.tensor_keys.terminated)]
+        return [unravel_key(k) for k in dict.fromkeys(keys)]
+
+    def _policy_and_action(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        keys = self.tensor_keys
+        probs = get_checked(tensordict, keys.probs, what="policy probabilities [*B, M, A]")
+        if probs.shape[:-2] != tensordict.batch_size:
+            raise ValueError(
+                f"{keys.probs!r} must be [*B, M, A] with *B = {tuple(tensordict.batch_size)}, "
+                f"got {tuple(probs.shape)}"
+            )
+        action = onehot_actions(
+            get_checked(tensordict, keys.action, what="the taken actions [*B, M]"),
+            probs.shape[-1],
+            batch_shape=probs.shape[:-1],
+            key=keys.action,
+        ).to(probs.dtype)
+        return probs, action
+
+    def _call_critic(self, tensordict: TensorDictBase, params: TensorDictBase | None):
+        # preserve_module_state=False (as TorchRL's own estimators do): the default would turn
+        # the frozen target tensors into grad-requiring Parameters in place.
+        ctx = (
+            params.to_module(self.value_network, preserve_module_state=False)
+            if params is not None
+            else contextlib.nullcontext()
+        )
+        with ctx:
+            self.value_network(tensordict)
+        return get_checked(tensordict, self.tensor_keys.value, what="the critic's output")
+
+    def _signal(self, tensordict: TensorDictBase, n_agents: int) -> torch.Tensor:
+        """The reward each value regresses on, shaped to broadcast against it."""
+        key = self.tensor_keys.reward
+        reward = get_checked(tensordict, _next(key), what="reward")
+        batch = tensordict.batch_size
+        per_agent = batch + (n_agents, 1)
+        if self.individual:
+            if reward.shape != per_agent:
+                raise ValueError(
+                    f"COMA-indiv needs per-agent rewards ('next', {key!r}) of shape "
+                    f"{tuple(per_agent)}, got {tuple(reward.shape)}"
+                )
+            return reward.unsqueeze(-3)  # agent j's reward on the j axis: [*B, 1, M_j, 1]
+        if reward.shape == per_agent:
+            return reward.sum(-2)  # the team reward: Σ_j r_j -> [*B, 1]
+        if reward.shape != batch + (1,):
+            raise ValueError(
+                f"COMA needs a per-agent reward {tuple(per_agent)} (summed into the team reward) "
+                f"or a root team reward {tuple(batch + (1,))} under ('next', {key!r}), got "
+                f"{tuple(reward.shape)}"
+            )
+        return reward
+
+    def value_estimate(
+        self,
+        tensordict: TensorDictBase,
+        target_params: TensorDictBase | None = None,
+        next_value: torch.Tensor | None = None,
+        time_dim: int | None = None,
+        **kwargs,
+    ) -> torch.Tensor:
+        """TD(λ) targets ``[*B, M, 1]`` (COMA) or ``[*B, M, M, 1]`` (COMA-indiv)."""
+        keys = self.tensor_keys
+        time_dim = time_dim if time_dim is not None else self.time_dim
+        if time_dim is None:
+            time_dim = time_dim_of(tensordict)
+        probs, action = self._policy_and_action(tensordict)
+        done = _root_flag(tensordict, _next(keys.done), "done flags [*B, 1]")
+        terminated = _root_flag(tensordict, _next(keys.terminated), "terminated flags [*B, 1]")
+        if next_value is None:
+            next_probs = get_checked(
+                tensordict, _next(keys.probs),
+                what="policy probabilities at the next observation [*B, M, A]",
+            )
+            soft_action = bootstrap_action_input(
+                action, next_probs.to(action.dtype), done, time_dim
+            )
+            next_td = get_checked(tensordict, "next", what="the next step").clone(False)
+            next_td.set(keys.action, soft_action)
+            q_next = self._call_critic(next_td, target_params)
+            _check_action_value(q_next, tensordict.batch_size, *probs.shape[-2:],
+                                individual=self.individual, key=_next(keys.value))
+            next_value = expected_action_value(q_next, soft_action, individual=self.individual)
+        reward = self._signal(tensordict, probs.shape[-2]).to(next_value.dtype)
+        return td_lambda_return(
+            self.gamma, self.lmbda, next_value, reward, done, terminated, time_dim=time_dim
+        )
+
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        params: TensorDictBase | None = None,
+        target_params: TensorDictBase | None = None,
+        time_dim: int | None = None,
+    ) -> TensorDictBase:
+        """Writes ``advantage`` (``[*B, M, 1]``) and ``value_target``; both detached."""
+        with torch.no_grad():
+            probs, action = self._policy_and_action(tensordict)
+            q = _check_action_value(
+                self._call_critic(tensordict, params), tensordict.batch_size, *probs.shape[-2:],
+                individual=self.individual, key=self.tensor_keys.value,
+            )
+            tensordict.set(
+                self.tensor_keys.advantage,
+                counterfactual_advantage(q, probs, action, individual=self.individual),
+            )
+            tensordict.set(
+                self.tensor_keys.value_target,
+                self.value_estimate(tensordict, target_params=target_params, time_dim=time_dim),
+            )
+        return tensordict
+
+
+# ---------------------------------------------------------------------------------------------
+# Losses
+# ---------------------------------------------------------------------------------------------
+class _CounterfactualLoss(LossModule):
+    """Everything COMA and COMA-indiv share; subclasses only set ``_individual``."""
+
+    @dataclass
+    class _AcceptedKeys:
+        """Maintains default values for all configurable tensordict keys.
+
+        This class defines which tensordict keys can be set using
+        ``.set_keys(key_name=key_value)`` and their default values. A ``group=`` other than
+        ``"agents"`` replaces the leading ``"agents"`` of every default.
+
+        Attributes:
+            advantage (NestedKey): the advantage ``[*B, M, 1]``, used if present in the input,
+                else computed from the current critic and policy.
+                Defaults to ``("agents", "advantage")``.
+            value_target (NestedKey): the critic's TD(λ) targets, used if present, else
+                computed with the target critic. Defaults to ``("agents", "value_target")``.
+            action_value (NestedKey): the critic's output ``[*B, M, A]`` / ``[*B, M, M, A]``.
+                Defaults to ``("agents", "action_value")``.
+            action (NestedKey): the taken actions ``[*B, M]`` (int) or one-hot ``[*B, M, A]``;
+                also the critic's action input. Defaults to the actor's sample key,
+                ``("agents", "action")``.
+            probs (NestedKey): where the loss writes the policy's probabilities (detached) for
+                the critic and the estimator. Defaults to ``("agents", "probs")``.
+            reward (NestedKey): read under ``"next"``; per agent ``[*B, M, 1]``, or for
+                :class:`COMALoss` also a root team reward ``[*B, 1]`` (e.g. ``"reward"``).
+                Defaults to ``("agents", "reward")``.
+            done (NestedKey): root done flag, read under ``"next"``. Defaults to ``"done"``.
+            terminated (NestedKey): root terminated flag, read under ``"next"``.
+                Defaults to ``"terminated"``.
+        """
+
+        advantage: NestedKey = ("agents", "advantage")
+        value_target: NestedKey = ("agents", "value_target")
+        action_value: NestedKey = ("agents", "action_value")
+        action: NestedKey = ("agents", "action")
+        probs: NestedKey = ("agents", "probs")
+        reward: NestedKey = ("agents", "reward")
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = COMA_TD_LAMBDA
+    SUPPORTED_VALUE_ESTIMATORS = (COMA_TD_LAMBDA,)
+    _schedulable_buffers = frozenset({"entropy_coeff", "critic_coeff"})
+    _individual: bool = False
+
+    actor_network: ProbabilisticTensorDictSequential
+    critic_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    critic_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_critic_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        critic_network: TensorDictModule,
+        *,
+        entropy_coeff: float = 1e-3,
+        critic_coeff: float = 1.0,
+        loss_critic_type: str = "l2",
+        group: str = "agents",
+        reduction: str | None = None,
+        **kwargs,
+    ) -> None:
+        if "gamma" in kwargs or "lmbda" in kwargs:
+            raise TypeError(_GAMMA_LMBDA_DEPREC_ERROR.replace("ValueEstimators.<value_fun>",
+                                                              f'"{COMA_TD_LAMBDA}"'))
+        for old in ("entropy_coef", "critic_coef"):
+            if old in kwargs:
+                raise TypeError(f"{old!r} is not accepted; use {old + 'f'!r} instead.")
+        if kwargs:
+            raise TypeError(f"{type(self).__name__} got unexpected arguments {sorted(kwargs)}")
+        if loss_critic_type not in ("l2", "l1", "smooth_l1"):
+            raise ValueError(
+                f"loss_critic_type must be 'l2', 'l1' or 'smooth_l1', got {loss_critic_type!r}"
+            )
+        super().__init__()
+        self.convert_to_functional(actor_network, "actor_network")
+        # The TD(λ) bootstrap uses a frozen copy, moved only by SoftUpdate / HardUpdate.
+        self.convert_to_functional(critic_network, "critic_network", create_target_params=True)
+        self.register_coeff_buffer("entropy_coeff", entropy_coeff)
+        self.register_coeff_buffer("critic_coeff", critic_coeff)
+        self.loss_critic_type = loss_critic_type
+        self.reduction = reduction if reduction is not None else "mean"
+        self._in_keys = None
+        self._group = group
+        if group != "agents":
+            self.set_keys(**{
+                name: (group,) + key[1:]
+                for name, key in asdict(self.default_keys()).items()
+                if isinstance(key, tuple) and key[0] == "agents"
+            })
+        # Like PPO: take the action key from the actor (e.g. ("agents", "action")).
+        sample_keys = getattr(self.actor_network, "dist_sample_keys", None)
+        if sample_keys:
+            self.set_keys(action=sample_keys[0])
+
+    # -- keys ---------------------------------------------------------------------------------
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if getattr(self, "_value_estimator", None) is not None:
+            self._value_estimator.set_keys(**self._estimator_keys())
+        self._set_in_keys()
+
+    def _estimator_keys(self) -> dict:
+        keys = self.tensor_keys
+        return {
+            "advantage": keys.advantage,
+            "value_target": keys.value_target,
+            "value": keys.action_value,
+            "action": keys.action,
+            "probs": keys.probs,
+            "reward": keys.reward,
+            "done": keys.done,
+            "terminated": keys.terminated,
+        }
+
+    def _set_in_keys(self) -> None:
+        keys = []
+        _maybe_add_or_extend_key(keys, self.actor_network.in_keys)
+        _maybe_add_or_extend_key(keys, self.actor_network.in_keys, "next")
+        critic_in = [k for k in self.critic_network.in_keys if k != self.tensor_keys.action]
+        _maybe_add_or_extend_key(keys, critic_in)
+        _maybe_add_or_extend_key(keys, critic_in, "next")
+        _maybe_add_or_extend_key(keys, self.tensor_keys.action)
+        for key in (self.tensor_keys.reward, self.tensor_keys.done, self.tensor_keys.terminated):
+            _maybe_add_or_extend_key(keys, key, "next")
+        self._in_keys = list(dict.fromkeys(unravel_key(k) for k in keys))
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        return [
+            "loss_objective",
+            "loss_critic",
+            "loss_entropy",
+            "entropy",
+            "advantage_abs_mean",
+            "explained_variance",
+        ]
+
+    @out_keys.setter
+    def out_keys(self, values):
+        pass
+
+    # -- value estimator ------------------------------------------------------------------------
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        """Builds the critic's target estimator; ``gamma`` and ``lmbda`` are set here.
+
+        Examples:
+            >>> loss.make_value_estimator(gamma=0.95, lmbda=0.9)  # "coma_td_lambda"
+        """
+        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
+        if value_type is None:
+            return self
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys=self._estimator_keys(),
+            **hp,
+        )
+        return self
+
+    # -- forward ---------------------------------------------------------------------------------
+    def _policy(self, tensordict: TensorDictBase):
+        """The current policy's distribution at ``s_t`` (with grads) and ``π(s_{t+1})`` (detached).
+
+        Both probabilities are written, detached, under ``probs`` so that the critic and the
+        estimator read them as ordinary tensordict entries.
+        """
+        next_td = get_checked(tensordict, "next", what="the next step")
+        for key in self.actor_network.in_keys:  # a readable error before the actor's own
+            get_checked(tensordict, key, what="an actor input")
+            get_checked(next_td, key, what="an actor input, at the next step (under 'next')")
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            dist = self.actor_network.get_dist(tensordict)
+            with torch.no_grad():
+                next_probs = self.actor_network.get_dist(next_td).probs
+        probs = dist.probs
+        if probs.shape[:-2] != tensordict.batch_size:
+            raise ValueError(
+                f"the actor's probabilities must be [*B, M, A] with *B = "
+                f"{tuple(tensordict.batch_size)}, got {tuple(probs.shape)}"
+            )
+        tensordict.set(self.tensor_keys.probs, probs.detach())
+        next_td.set(self.tensor_keys.probs, next_probs)
+        return dist
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Actor, critic and entropy losses of COMA (see the class docstring)."""
+        tensordict = tensordict.clone(False)  # never mutate the caller's data
+        keys = self.tensor_keys
+        individual = self._individual
+        dist = self._policy(tensordict)
+        probs = tensordict.get(keys.probs)
+        n_agents, n_actions = probs.shape[-2:]
+        action = onehot_actions(
+            get_checked(tensordict, keys.action, what="the taken actions [*B, M]"),
+            n_actions,
+            batch_shape=probs.shape[:-1],
+            key=keys.action,
+        ).to(probs.dtype)
+
+        with self.critic_network_params.to_module(
+            self.critic_network, preserve_module_state=False
+        ):
+            self.critic_network(tensordict)
+        q = _check_action_value(
+            get_checked(tensordict, keys.action_value, what="the critic's output"),
+            tensordict.batch_size, n_agents, n_actions, individual=individual,
+            key=keys.action_value,
+        )
+
+        advantage = tensordict.get(keys.advantage, None)
+        if advantage is None:
+            # Detached: the actor's gradient must not flow into the critic.
+            advantage = counterfactual_advantage(q.detach(), probs, action, individual=individual)
+        elif advantage.shape != probs.shape[:-1] + (1,):
+            raise ValueError(
+                f"{keys.advantage!r} must be [*B, M, 1] = {tuple(probs.shape[:-1] + (1,))}, "
+                f"got {tuple(advantage.shape)}"
+            )
+        advantage = advantage.detach()
+
+        target = tensordict.get(keys.value_target, None)
+        if target is None:
+            with torch.no_grad():
+                target = self.value_estimator.value_estimate(
+                    tensordict, target_params=self.target_critic_network_params
+                )
+        q_taken = expected_action_value(q, action, individual=individual)
+        if target.shape != q_taken.shape:
+            raise ValueError(
+                f"{keys.value_target!r} must have shape {tuple(q_taken.shape)}, "
+                f"got {tuple(target.shape)}"
+            )
+        target = target.detach()
+
+        log_prob = dist.log_prob(action.argmax(-1))  # [*B, M]
+        entropy = dist.entropy()  # [*B, M]
+        loss_objective = -(advantage.squeeze(-1) * log_prob)
+        loss_critic = self.critic_coeff * distance_loss(q_taken, target, self.loss_critic_type)
+        td_out = TensorDict(
+            {
+                "loss_objective": self._reduce_loss(loss_objective, tensordict),
+                "loss_critic": self._reduce_loss(loss_critic, tensordict),
+                "loss_entropy": -self.entropy_coeff * self._reduce_loss(entropy, tensordict),
+                "entropy": entropy.detach().mean(),
+                "advantage_abs_mean": advantage.abs().mean(),
+                "explained_variance": explained_variance(q_taken, target),
+            },
+            batch_size=[],
+        )
+        self._clear_weakrefs(
+            tensordict, td_out, "actor_network_params", "critic_network_params",
+            "target_critic_network_params",
+        )
+        return td_out
+
+
+class COMALoss(_CounterfactualLoss):
+    """COMA: counterfactual multi-agent policy gradients (Foerster et al., AAAI 2018).
+
+    Agent ``i``'s advantage (paper eq. 8) compares the joint action's value with its expectation
+    over agent ``i``'s own action, the others' held fixed:
+
+        A_i = Q(s, a) − Σ_b π_i(b) Q(s, (a^{-i}, b)),
+
+    from the current critic and the current policy's probabilities (``get_dist(td).probs``; the
+    loss never samples), detached. The actor minimises ``−A_i log π_i(a_i)``; the critic
+    regresses ``Q(s, a)`` (every row ``i``) on TD(λ) targets of the **team reward** — the sum of
+    ``("next", group, "reward")`` over agents, or a root reward set with
+    ``loss.set_keys(reward="reward")`` — bootstrapped from a target critic (see
+    :class:`COMATDLambdaEstimator`; update it with :class:`~torchrl.objectives.SoftUpdate` or
+    :class:`~torchrl.objectives.HardUpdate`).
+
+    Args:
+        actor_network (ProbabilisticTensorDictSequential): a ``ProbabilisticActor`` with a
+            ``Categorical`` over ``(group, "logits")`` writing ``(group, "action")``.
+        critic_network (TensorDictModule): writes ``(group, "action_value")`` ``[*B, M, A]``,
+            ``[..., i, b] = Q(s, (a^{-i}, b))``, e.g. :class:`~torchrl_prd.modules.COMACritic`.
+            It reads the actions under the loss's ``action`` key (float one-hot or soft actions
+            at the bootstrap step).
+
+    Keyword Args:
+        entropy_coeff (float, optional): entropy bonus weight. Defaults to ``1e-3``.
+        critic_coeff (float, optional): critic loss weight. Defaults to ``1.0``.
+        loss_critic_type (str, optional): ``"l2"``, ``"l1"`` or ``"smooth_l1"``.
+            Defaults to ``"l2"`` (COMA's MSE).
+        group (str, optional): the agents' group key. Defaults to ``"agents"``.
+        reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"``. Defaults to ``"mean"``.
+
+    The discount and λ are set with ``loss.make_value_estimator(gamma=..., lmbda=...)``
+    (defaults 0.99 and 0.8); ``gamma=`` in the constructor raises ``TypeError``.
+
+    Outputs: ``loss_objective``, ``loss_critic``, ``loss_entropy`` and the diagnostics
+    ``entropy``, ``advantage_abs_mean`` (mean ``|A|``) and ``explained_variance`` (of ``Q(s, a)``
+    against its targets), all scalars.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_prd.modules.coma_critic import COMACritic
+        >>> M, A, O, T = 3, 4, 5, 10
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(torch.nn.Linear(O, A), [("agents", "observation")],
+        ...                      [("agents", "logits")]),
+        ...     in_keys=[("agents", "logits")], out_keys=[("agents", "action")],
+        ...     distribution_class=torch.distributions.Categorical, return_log_prob=True)
+        >>> critic = COMACritic(n_agents=M, n_actions=A, observation_dim=O)
+        >>> loss = COMALoss(actor, critic)
+        >>> loss.make_value_estimator(gamma=0.99, lmbda=0.8)
+        >>> updater = SoftUpdate(loss, tau=0.01)
+        >>> agents = lambda: TensorDict({"observation": torch.randn(T, M, O)}, [T, M])
+        >>> data = TensorDict({"agents": agents(), "next": {"agents": agents()}}, [T])
+        >>> data["agents", "action"] = torch.randint(A, (T, M))
+        >>> data["next", "agents", "reward"] = torch.randn(T, M, 1)
+        >>> data["next", "done"] = torch.zeros(T, 1, dtype=torch.bool)
+        >>> data["next", "terminated"] = torch.zeros(T, 1, dtype=torch.bool)
+        >>> out = loss(data)
+        >>> (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        >>> updater.step()
+    """
+
+    _individual = False
+
+
+class COMAIndivLoss(_CounterfactualLoss):
+    """COMA-indiv: COMA with one Q per reward stream (Freed et al., RA-L 2022, §V-C).
+
+    The critic outputs ``Q_j(s, (a^{-i}, b))`` ``[*B, M, M, A]`` (``i`` acting agent, ``j``
+    reward stream), each ``Q_j`` regressed on TD(λ) targets of agent ``j``'s own reward
+    ``("next", group, "reward")[..., j, :]``, and
+
+        A_i = Σ_j [Q_j(s, a) − Σ_b π_i(b) Q_j(s, (a^{-i}, b))].
+
+    When every agent's reward is the team reward and ``Σ_j Q_j = Q`` this is exactly
+    :class:`COMALoss`'s advantage. Arguments, keys and outputs are those of :class:`COMALoss`;
+    the critic is e.g. :class:`~torchrl_prd.modules.COMAIndivCritic` and the reward must be
+    per agent ``[*B, M, 1]``.
+
+    Examples:
+        >>> from torchrl_prd.modules.coma_critic import COMAIndivCritic
+        >>> loss = COMAIndivLoss(actor, COMAIndivCritic(n_agents=M, n_actions=A,
+        ...                                             observation_dim=O))
+        >>> out = loss(data)  # the same data as in COMALoss's example
+    """
+
+    _individual = True
