@@ -1,0 +1,39 @@
+"""The paper's tasks (and an asymmetric one) as vectorised VMAS scenarios.
+
+``make_env(task, num_envs=...)`` gives a TorchRL environment, ``make_pettingzoo_env(task)``
+a PettingZoo ``ParallelEnv``; ``influence_graph(env)`` returns the ground-truth
+``[M, M]`` graph (``[i, j]``: agent i's actions can change agent j's reward) and
+``task_info_keys(task)`` the per-agent info names. Spawns draw from VMAS's own random
+state; ``get_vmas_rng_state`` / ``set_vmas_rng_state`` checkpoint it (see ``seeding``).
+"""
+from __future__ import annotations
+
+from torchrl_prd.envs.base import PointMassScenario
+from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
+from torchrl_prd.envs.factory import Factory
+from torchrl_prd.envs.paired_agents import PairedAgents
+from torchrl_prd.envs.pettingzoo_env import make_pettingzoo_env, PRDParallelEnv
+from torchrl_prd.envs.registry import get_task, influence_graph, make_env, task_info_keys, TASKS
+from torchrl_prd.envs.seeding import get_vmas_rng_state, set_vmas_rng_state
+from torchrl_prd.envs.social_dilemma import SocialDilemma
+from torchrl_prd.envs.vmas_env import PRDVmasEnv
+
+__all__ = [
+    "TASKS",
+    "CollisionV1",
+    "CollisionV2",
+    "CollisionV3",
+    "Factory",
+    "PRDParallelEnv",
+    "PRDVmasEnv",
+    "PairedAgents",
+    "PointMassScenario",
+    "SocialDilemma",
+    "get_task",
+    "get_vmas_rng_state",
+    "influence_graph",
+    "make_env",
+    "make_pettingzoo_env",
+    "set_vmas_rng_state",
+    "task_info_keys",
+]

@@ -1,0 +1,131 @@
+"""The PRD tasks as PettingZoo ``ParallelEnv`` objects (one environment, numpy I/O).
+
+:func:`make_pettingzoo_env` runs a task through VMAS's own per-agent step with
+``num_envs=1``: gymnasium spaces (``Box`` observations, ``Discrete(5)`` actions), seeding
+through ``reset(seed=...)``, no terminations and a truncation of every agent at
+``max_steps``. It passes ``pettingzoo.test.parallel_api_test`` and TorchRL's
+:class:`~torchrl.envs.libs.pettingzoo.PettingZooWrapper` accepts it (its default group
+is ``"agent"``; infos appear under ``("agent", "info", name)``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import vmas
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from torchrl_prd.envs.base import check_int, PointMassScenario
+from torchrl_prd.envs.dynamics import N_ACTIONS
+from torchrl_prd.envs.registry import get_task
+
+__all__ = ["PRDParallelEnv", "make_pettingzoo_env"]
+
+
+class PRDParallelEnv(ParallelEnv):
+    """A PRD task as a PettingZoo parallel environment.
+
+    Parameters
+    ----------
+    task : str
+        A key of :data:`~torchrl_prd.envs.TASKS`.
+    max_steps : int
+        Steps after which every agent is truncated.
+    **task_kwargs
+        Task arguments (``n_agents``, ``n_teams`` ...).
+    """
+
+    metadata = {"name": "torchrl_prd", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, task: str, *, max_steps: int = 50, **task_kwargs):
+        self.max_steps = check_int("make_pettingzoo_env", "max_steps", max_steps)
+        self.scenario: PointMassScenario = get_task(task)()
+        self.metadata = {**self.metadata, "name": f"torchrl_prd_{task}"}
+        self.render_mode = None
+        self._env = vmas.make_env(
+            self.scenario,
+            num_envs=1,
+            device="cpu",
+            continuous_actions=False,
+            max_steps=None,  # the time limit is ours, as a truncation
+            **task_kwargs,
+        )
+        self.possible_agents = [agent.name for agent in self._env.agents]
+        self.agents: list[str] = []
+        self._t = 0
+        obs_dim = self.scenario.observation_dim
+        self._observation_spaces = {
+            name: spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+            for name in self.possible_agents
+        }
+        self._action_spaces = {name: spaces.Discrete(N_ACTIONS) for name in self.possible_agents}
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        return self._action_spaces[agent]
+
+    def influence_graph(self) -> torch.Tensor:
+        """The task's structural influence graph ``[M, M]``."""
+        return self.scenario.influence_graph()
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._env.seed(seed)
+            for i, name in enumerate(self.possible_agents):
+                self._action_spaces[name].seed(seed + i)
+        self._env.reset(return_observations=False)
+        self._t = 0
+        self.agents = list(self.possible_agents)
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        missing = [name for name in self.possible_agents if name not in actions]
+        if missing:
+            raise KeyError(f"no action for agents {missing}")
+        action_list = [
+            torch.tensor([[int(actions[name])]], dtype=torch.long) for name in self.possible_agents
+        ]
+        _, rewards, _, _ = self._env.step(action_list)
+        self._t += 1
+        truncated = self._t >= self.max_steps
+        names = self.possible_agents
+        out = (
+            self._observations(),
+            {name: float(r[0]) for name, r in zip(names, rewards)},
+            dict.fromkeys(names, False),
+            dict.fromkeys(names, truncated),
+            self._infos(),
+        )
+        if truncated:
+            self.agents = []
+        return out
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        obs = self.scenario.observations[0].cpu().numpy().astype(np.float32)
+        return {name: obs[i] for i, name in enumerate(self.possible_agents)}
+
+    def _infos(self) -> dict[str, dict[str, float]]:
+        info = {k: v[0].cpu().tolist() for k, v in self.scenario.infos.items()}
+        return {
+            name: {k: v[i] for k, v in info.items()} for i, name in enumerate(self.possible_agents)
+        }
+
+    def close(self) -> None:
+        return
+
+
+def make_pettingzoo_env(task: str, *, max_steps: int = 50, **task_kwargs) -> PRDParallelEnv:
+    """A PettingZoo ``ParallelEnv`` of ``task`` (see :class:`PRDParallelEnv`).
+
+    Examples
+    --------
+    >>> from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    >>> env = PettingZooWrapper(make_pettingzoo_env("factory"), seed=0)
+    >>> env.rollout(10)["next", "agent", "reward"].shape
+    torch.Size([10, 9, 1])
+    """
+    return PRDParallelEnv(task, max_steps=max_steps, **task_kwargs)

@@ -1,0 +1,141 @@
+"""Task registry and the TorchRL entry point :func:`make_env`.
+
+``make_env(task)`` builds a :class:`~torchrl_prd.envs.vmas_env.PRDVmasEnv` (a
+:class:`~torchrl.envs.libs.vmas.VmasEnv` with a batched step) over a *fresh* scenario
+instance (VMAS shares state between environments built from one instance),
+with discrete categorical actions, and adds two transforms:
+
+* :class:`~torchrl.envs.transforms.StepCounter` with ``max_steps``: the time limit
+  appears as ``truncated`` (and ``done``) while ``terminated`` stays False, so value
+  targets bootstrap at the limit. VMAS's own ``max_steps`` is left unset because VMAS
+  reports it as termination.
+* :class:`~torchrl.envs.transforms.RewardSum` per agent into
+  ``("agents", "episode_reward")``.
+
+No task terminates on its own, so every environment of the batch resets at the same step
+and VMAS's vectorised reset is used.
+"""
+from __future__ import annotations
+
+import torch
+from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEnv
+
+from torchrl_prd.envs.base import check_int, PointMassScenario
+from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
+from torchrl_prd.envs.factory import Factory
+from torchrl_prd.envs.paired_agents import PairedAgents
+from torchrl_prd.envs.social_dilemma import SocialDilemma
+from torchrl_prd.envs.vmas_env import PRDVmasEnv
+
+__all__ = ["TASKS", "get_task", "influence_graph", "make_env", "task_info_keys"]
+
+#: Task name -> scenario class.
+TASKS: dict[str, type[PointMassScenario]] = {
+    cls.task_name: cls
+    for cls in (PairedAgents, CollisionV1, CollisionV2, CollisionV3, SocialDilemma, Factory)
+}
+
+
+def get_task(task: str) -> type[PointMassScenario]:
+    """The scenario class registered as ``task``; ``ValueError`` listing names otherwise."""
+    try:
+        return TASKS[task]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}") from None
+
+
+def task_info_keys(task: str) -> list[str]:
+    """Names of the per-agent infos ``("agents", "info", name)`` that ``task`` emits."""
+    return list(get_task(task).info_keys)
+
+
+def make_env(
+    task: str,
+    *,
+    num_envs: int = 1,
+    device: str | torch.device = "cpu",
+    seed: int | None = None,
+    max_steps: int = 50,
+    **task_kwargs,
+) -> TransformedEnv:
+    """A batched TorchRL environment of one of the :data:`TASKS`.
+
+    Parameters
+    ----------
+    task : str
+        A key of :data:`TASKS`.
+    num_envs : int
+        Number of vectorised environments (the batch size ``[num_envs]``).
+    device : str or torch.device
+        Where VMAS simulates and tensors live.
+    seed : int, optional
+        Seeds VMAS (torch's CPU generator): the same seed gives the same spawns.
+    max_steps : int
+        Episode length; reached, it is reported as ``truncated``.
+    **task_kwargs
+        Task arguments such as ``n_agents`` or ``n_teams``; unknown ones raise
+        ``TypeError``, invalid values ``ValueError``.
+
+    Returns
+    -------
+    TransformedEnv
+        Group ``"agents"``: ``("agents", "observation")`` ``[num_envs, M, obs_dim]``
+        float32, ``("agents", "action")`` ``[num_envs, M]`` int64 in ``range(5)``,
+        ``("next", "agents", "reward")`` ``[num_envs, M, 1]``, the infos of
+        :func:`task_info_keys` under ``("agents", "info", name)`` ``[num_envs, M, 1]``,
+        ``("agents", "episode_reward")`` and root ``done`` / ``terminated`` /
+        ``truncated`` ``[num_envs, 1]``. :func:`influence_graph` accepts it.
+
+    Examples
+    --------
+    >>> env = make_env("collision_v1", num_envs=4, seed=0)
+    >>> env.rollout(50)["next", "agents", "reward"].shape
+    torch.Size([4, 50, 8, 1])
+    """
+    scenario_cls = get_task(task)
+    check_int("make_env", "num_envs", num_envs)
+    check_int("make_env", "max_steps", max_steps)
+    base = PRDVmasEnv(
+        scenario=scenario_cls(),
+        num_envs=num_envs,
+        device=device,
+        continuous_actions=False,
+        categorical_actions=True,
+        max_steps=None,
+        seed=seed,
+        **task_kwargs,
+    )
+    reward_key = ("agents", "reward")
+    return TransformedEnv(
+        base,
+        Compose(
+            StepCounter(max_steps=max_steps),
+            RewardSum(in_keys=[reward_key], out_keys=[("agents", "episode_reward")]),
+        ),
+    )
+
+
+def _scenario_of(env) -> PointMassScenario:
+    obj = env
+    for _ in range(8):  # TransformedEnv / VmasEnv / vmas Environment / wrappers
+        if isinstance(obj, PointMassScenario):
+            return obj
+        for attr in ("scenario", "base_env", "_env"):
+            inner = getattr(obj, attr, None) if not isinstance(obj, str) else None
+            if inner is not None and not isinstance(inner, str) and inner is not obj:
+                obj = inner
+                break
+        else:
+            break
+    raise TypeError(f"no torchrl_prd task scenario found in {type(env).__name__}")
+
+
+def influence_graph(env: EnvBase | PointMassScenario) -> torch.Tensor:
+    """Ground-truth structural influence graph ``[M, M]`` (bool) of a task environment.
+
+    ``[i, j]`` is True iff agent ``i``'s actions can change agent ``j``'s reward (the
+    PRD layout: ``i`` acting, ``j`` rewarded). Accepts what :func:`make_env` or
+    :func:`~torchrl_prd.envs.make_pettingzoo_env` return (also wrapped by TorchRL's
+    ``PettingZooWrapper``), or a scenario.
+    """
+    return _scenario_of(env).influence_graph()

@@ -1,0 +1,109 @@
+"""``social_dilemma``: teams race to their own region and can sabotage the other team's.
+
+Every agent starts on the left edge; each team has a circular region (radius 0.2) on the
+right edge. Teams are contiguous blocks (agents 0-3 and 4-7 by default).
+
+Spawn
+    agents at ``(-1, y)``, ``y ~ U(-1, 1)`` (no overlap check, no contact). Region ``k``
+    is centred at ``(0.8, y_k)`` with ``y_k`` drawn in the ``k``-th horizontal band of
+    ``[-1, 1]`` (shrunk by 0.2 next to its neighbours) and resampled while two adjacent
+    regions are closer than ``1.6 / n_teams`` vertically. With two teams this is the
+    research rule: ``y_0 ~ U(-1, -0.2)``, ``y_1 ~ U(0.2, 1)``, ``|y_0 - y_1| >= 0.8``.
+Reward of agent ``j``
+    ``x_j / 100 + 0.125 * #{regions (either team's) j stands in}
+    - 0.25 * #{other-team agents standing in j's team region}``; "standing in" means the
+    centre is closer than 0.2 to the region centre.
+Observation
+    ``[pos (2), vel (2), own region centre (2), every region centre in team order
+    (2 * n_teams), team one-hot (n_teams)]`` -- 12 with two teams.
+Info
+    ``at_goal``: ``j`` stands in its own team's region.
+Influence graph
+    ``[i, j]`` iff ``i == j`` or ``i`` and ``j`` are on different teams: an agent moves its
+    own reward and, by intruding, every other-team agent's; teammates never affect each
+    other.
+"""
+from __future__ import annotations
+
+import torch
+
+from torchrl_prd.envs.base import check_int, PointMassScenario, uniform
+
+__all__ = ["SocialDilemma"]
+
+_REGION_RADIUS = 0.2
+_REGION_X = 0.8
+_REGION_BONUS = 0.125
+_INTRUDER_PENALTY = 0.25
+_MAX_TEAMS = 4  # beyond this the shrunk bands vanish
+
+
+class SocialDilemma(PointMassScenario):
+    """``social_dilemma`` (default M = 8, two teams).
+
+    Keyword arguments: ``n_agents`` (default 8) and ``n_teams`` (2 to 4, default 2;
+    ``n_agents`` must be divisible by it).
+    """
+
+    task_name = "social_dilemma"
+    goal_radius = _REGION_RADIUS
+
+    def configure(self, *, n_agents: int = 8, n_teams: int = 2) -> int:
+        check_int(self.task_name, "n_agents", n_agents, minimum=2)
+        check_int(self.task_name, "n_teams", n_teams, minimum=2)
+        if n_teams > _MAX_TEAMS:
+            raise ValueError(f"{self.task_name}: n_teams must be <= {_MAX_TEAMS}, got {n_teams}")
+        if n_agents % n_teams:
+            raise ValueError(
+                f"{self.task_name}: n_agents ({n_agents}) must be divisible by "
+                f"n_teams ({n_teams})"
+            )
+        self.n_teams = n_teams
+        self.team = torch.arange(n_agents) // (n_agents // n_teams)
+        self._team_dev = self.team.to(self._device)
+        # [M, K]: agent j is NOT on team k (an intruder in region k).
+        self._other_team = (self.team.unsqueeze(1) != torch.arange(n_teams)).float().to(
+            self._device
+        )
+        return n_agents
+
+    def sample_layout(self, n: int) -> dict[str, torch.Tensor]:
+        m, k = self.n_agents, self.n_teams
+        pos = torch.stack([torch.full((n, m), -1.0), uniform(-1.0, 1.0, n, m)], dim=-1)
+        band = 2.0 / k
+        low = -1.0 + band * torch.arange(k) + 0.2 * (torch.arange(k) > 0)
+        high = -1.0 + band * (torch.arange(k) + 1) - 0.2 * (torch.arange(k) < k - 1)
+        y = torch.rand(n, k) * (high - low) + low
+        while True:
+            bad = (y.diff(dim=-1) < 1.6 / k).any(-1)
+            if not bad.any():
+                break
+            y[bad] = torch.rand(int(bad.sum()), k) * (high - low) + low
+        regions = torch.stack([torch.full_like(y, _REGION_X), y], dim=-1)
+        return {"pos": pos, "goal": regions[:, self.team], "regions": regions}
+
+    def update_state_cache(self) -> None:
+        # [B, M, K]: agent j stands in region k.
+        gap = torch.linalg.vector_norm(self.pos.unsqueeze(2) - self.regions.unsqueeze(1), dim=-1)
+        self._in_region = (gap < _REGION_RADIUS).float()
+
+    def compute_reward(self, progress: torch.Tensor) -> torch.Tensor:
+        # Intruders per region [B, K], then looked up by each agent's team.
+        intruders = (self._in_region * self._other_team).sum(1)
+        return (
+            self.pos[..., 0] / 100
+            + _REGION_BONUS * self._in_region.sum(-1)
+            - _INTRUDER_PENALTY * intruders[:, self._team_dev]
+        )
+
+    def compute_info(self) -> dict[str, torch.Tensor]:
+        own = self._in_region.gather(-1, self._team_dev.expand(self._batch_dim, -1).unsqueeze(-1))
+        return {"at_goal": own.squeeze(-1)}
+
+    def observation_features(self) -> list[torch.Tensor]:
+        regions = self.regions.flatten(1).unsqueeze(1).expand(-1, self.n_agents, -1)
+        return [regions, self._one_hot(self.team, self.n_teams)]
+
+    def influence_graph(self) -> torch.Tensor:
+        eye = torch.eye(self.n_agents, dtype=torch.bool)
+        return eye | (self.team.unsqueeze(1) != self.team.unsqueeze(0))

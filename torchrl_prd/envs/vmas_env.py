@@ -1,0 +1,87 @@
+"""``PRDVmasEnv``: TorchRL's :class:`~torchrl.envs.libs.vmas.VmasEnv` with a batched step.
+
+``VmasEnv`` steps VMAS through per-agent lists: VMAS converts each agent's action, asks
+the scenario for each agent's observation, reward and info (cloning each), and TorchRL
+then builds one TensorDict per agent and stacks them. For the PRD tasks (up to 30 agents,
+one group) that Python work costs more than the physics. Our scenarios already hold every
+quantity as a ``[B, M, ...]`` tensor, so this subclass keeps ``VmasEnv``'s construction,
+specs and seeding and replaces only ``_step`` / ``_reset``' data path: the categorical
+actions ``[B, M]`` become forces in one lookup, the VMAS world integrates them
+(:class:`~torchrl_prd.envs.base.PointMassWorld`: VMAS's update batched over agents), and
+the output TensorDict is filled from the scenario's caches. The result is identical to
+the per-agent path (``tests/test_envs.py`` checks it) and the specs are ``VmasEnv``'s.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.libs.vmas import VmasEnv
+
+from torchrl_prd.envs.base import PointMassScenario
+from torchrl_prd.envs.dynamics import discrete_forces, N_ACTIONS
+
+__all__ = ["PRDVmasEnv"]
+
+
+class PRDVmasEnv(VmasEnv):
+    """``VmasEnv`` over a :class:`~torchrl_prd.envs.base.PointMassScenario`.
+
+    Takes ``VmasEnv``'s arguments; actions must be discrete and categorical (the only
+    configuration the PRD tasks define). The scenario is ``self.scenario``.
+    """
+
+    def __init__(self, scenario: PointMassScenario, **kwargs):
+        if not isinstance(scenario, PointMassScenario):
+            raise TypeError(f"expected a PointMassScenario instance, got {type(scenario)}")
+        if kwargs.get("continuous_actions", True) or not kwargs.get("categorical_actions", True):
+            raise ValueError("PRD tasks take categorical discrete actions only")
+        super().__init__(scenario=scenario, **kwargs)
+        self._group = "agents"
+        if list(self.group_map) != [self._group]:
+            raise RuntimeError(f"unexpected group map {self.group_map}")
+
+    @property
+    def scenario(self) -> PointMassScenario:
+        return self._env.scenario
+
+    def influence_graph(self) -> torch.Tensor:
+        """The task's structural influence graph ``[M, M]`` (see the scenario)."""
+        return self.scenario.influence_graph()
+
+    def _output(self, *, with_reward: bool) -> TensorDictBase:
+        scenario = self.scenario
+        group = {"observation": scenario.observations.clone()}
+        if with_reward:
+            group["reward"] = scenario.rewards.unsqueeze(-1).clone()
+        if scenario.infos:
+            group["info"] = {k: v.unsqueeze(-1).clone() for k, v in scenario.infos.items()}
+        done = torch.zeros(self.batch_size + (1,), dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {
+                "done": done,
+                "terminated": done.clone(),
+                self._group: TensorDict(group, batch_size=self.batch_size + (scenario.n_agents,)),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None or reset.all():
+            self._env.reset(return_observations=False)
+        else:
+            for env_index in torch.nonzero(reset.reshape(-1)).flatten().tolist():
+                self._env.reset_at(env_index, return_observations=False)
+        return self._output(with_reward=False)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get((self._group, "action")).to(self.device).long()
+        # A negative index would silently pick another action's force.
+        if action.numel() and (action.min() < 0 or action.max() >= N_ACTIONS):
+            raise ValueError(f"actions must lie in range({N_ACTIONS}), got {action.unique()}")
+        self.scenario.apply_forces(discrete_forces(action))
+        self._env.world.step()
+        self.scenario.post_step()
+        self._env.steps += 1
+        return self._output(with_reward=True)
