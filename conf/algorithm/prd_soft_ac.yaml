@@ -1,0 +1,6 @@
+# PRD-soft (beyond the paper): Â_ij weighted by w_ij / max_k w_kj instead of a hard threshold
+defaults:
+  - prd_ac
+  - _self_
+name: prd_soft_ac
+mode: prd_soft

@@ -1,0 +1,56 @@
+# PRD-AC and its baselines (Freed et al., RA-L 2022). `python examples/prd_ac.py` trains the
+# small embedded task below; `+task=<name>` picks a paper task (conf/task/), `algorithm=<name>`
+# a baseline or ablation (conf/algorithm/). Paper hyperparameters are the defaults.
+defaults:
+  - algorithm: prd_ac
+  - logger: csv
+  - _self_
+
+seed: 0
+device: cpu
+
+task:                     # embedded default: 4 paired agents, short episodes
+  name: paired_agents
+  n_agents: 4
+  max_steps: 25           # time limit (a truncation: values bootstrap)
+  kwargs: {}              # extra scenario arguments (e.g. n_teams)
+
+collector:
+  num_envs: 32            # vectorised VMAS envs = episodes per iteration
+  num_workers: 1          # > 1 switches to MultiSyncCollector (one process per worker)
+  iterations: 120         # one update per collected batch
+
+model:
+  actor_cells: [128, 128]
+  critic_embed_dim: 128   # PRD critic: embeddings, keys, queries, values
+  critic_hidden_dim: 128  # PRD critic: output MLP; COMA critics: hidden width
+
+optim:
+  actor_lr: 1.0e-3
+  critic_lr: 1.0e-2
+  max_grad_norm: 0.5
+
+loss:
+  gamma: 0.99
+  entropy_coeff: 1.0e-3
+  critic_coeff: 1.0
+
+eval:
+  interval: 20            # deterministic evaluation every N iterations (0: never)
+  episodes: 16
+
+checkpoint:
+  interval: 50            # every N iterations (0: only at the end)
+  dir: checkpoints
+
+resume: null              # path to a checkpoint to continue from
+progress_bar: true
+
+hydra:
+  run:
+    dir: outputs/${task.name}/${algorithm.name}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${task.name}/${algorithm.name}/seed${seed}
+  job:
+    chdir: true

@@ -1,0 +1,139 @@
+"""The training example: every algorithm from the command line, resume, seeding, bad configs."""
+from __future__ import annotations
+
+import importlib.util
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from torchrl_prd.training import ConfigError, load_checkpoint, validate_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "examples" / "prd_ac.py"
+ALGORITHMS = sorted(p.stem for p in (ROOT / "conf" / "algorithm").glob("*.yaml"))
+TINY = [
+    "task.n_agents=2",
+    "task.max_steps=5",
+    "collector.num_envs=3",
+    "collector.iterations=2",
+    "eval.interval=1",
+    "eval.episodes=2",
+    "checkpoint.interval=1",
+    "model.actor_cells=[16]",
+    "model.critic_embed_dim=8",
+    "model.critic_hidden_dim=8",
+    "progress_bar=false",
+]
+
+
+def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
+
+
+def tiny_config(*overrides: str):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("prd_ac", overrides=[*TINY, *overrides])
+
+
+@pytest.fixture(scope="module")
+def train():
+    spec = importlib.util.spec_from_file_location("prd_ac_example", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.train
+
+
+def test_every_algorithm_trains_from_the_command_line(tmp_path):
+    assert {"prd_ac", "shared_ac", "greedy_ac", "shared_ac_mc", "global_gae", "coma",
+            "coma_indiv", "prd_soft_ac", "prd_ppo"} <= set(ALGORITHMS)
+    sweep = tmp_path / "sweep"
+    proc = run_script(
+        "-m", f"algorithm={','.join(ALGORITHMS)}", "+task=collision_v1", *TINY,
+        f"hydra.sweep.dir={sweep}", cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for algorithm in ALGORITHMS:
+        run = sweep / "collision_v1" / algorithm / "seed0"
+        state = load_checkpoint(run / "checkpoints" / "last.pt")
+        assert state["iteration"] == 2 and state["episodes"] == 6, algorithm
+        rewards = (run / "logs" / f"collision_v1_{algorithm}_seed0" / "scalars" / "train"
+                   / "episode_reward.csv").read_text().splitlines()
+        assert len(rewards) == 2, algorithm
+
+
+def test_bad_config_stops_before_training_naming_the_option(tmp_path):
+    proc = run_script(*TINY, "algorithm.relevance_threshold.end=1.5", cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "algorithm.relevance_threshold.end=1.5 must lie in [0, 1]" in proc.stderr
+    assert not list(tmp_path.rglob("*.pt"))
+    proc = run_script(*TINY, "algorithm=ppo_but_wrong", cwd=tmp_path)
+    assert proc.returncode != 0 and "ppo_but_wrong" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("task.name=paired", "task.name='paired' is unknown"),
+        ("collector.num_envs=0", "collector.num_envs must be an integer >= 1"),
+        ("task.max_steps=2.5", "task.max_steps must be an integer"),
+        ("algorithm.relevance_threshold.start=-0.1", "relevance_threshold.start=-0.1"),
+        ("algorithm.mode=prd_hard", "algorithm.mode='prd_hard' must be one of"),
+        ("loss.gamma=1.5", "loss.gamma=1.5 must lie in [0, 1]"),
+        ("optim.actor_lr=0", "optim.actor_lr=0 must be > 0"),
+    ],
+)
+def test_config_validation(override, message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("(", r"\(")):
+        validate_config(tiny_config(override))
+
+
+def test_resumed_run_ends_with_the_uninterrupted_parameters(train, tmp_path, monkeypatch):
+    for name in ("straight", "interrupted"):
+        (tmp_path / name).mkdir()
+    monkeypatch.chdir(tmp_path / "straight")
+    train(tiny_config("collector.iterations=4", "algorithm=prd_ppo"))
+    monkeypatch.chdir(tmp_path / "interrupted")
+    train(tiny_config("collector.iterations=2", "algorithm=prd_ppo"))
+    train(tiny_config("collector.iterations=4", "algorithm=prd_ppo",
+                      f"resume={tmp_path / 'interrupted' / 'checkpoints' / 'last.pt'}"))
+    straight = load_checkpoint(tmp_path / "straight" / "checkpoints" / "last.pt")
+    resumed = load_checkpoint(tmp_path / "interrupted" / "checkpoints" / "last.pt")
+    assert resumed["iteration"] == straight["iteration"] == 4
+    assert resumed["episodes"] == straight["episodes"]
+    for key, value in straight["loss"].items():
+        assert torch.equal(resumed["loss"][key], value), key
+    for optim in ("actor_optim", "critic_optim"):
+        states = straight[optim]["state"], resumed[optim]["state"]
+        assert states[0].keys() == states[1].keys() and states[0]
+        for index, state in states[0].items():
+            for name, value in state.items():
+                assert torch.equal(states[1][index][name], value), (optim, index, name)
+    assert resumed["threshold"] == straight["threshold"]
+
+
+def test_same_seed_same_metrics(train, tmp_path, monkeypatch):
+    results = []
+    for name in ("a", "b", "c"):
+        (tmp_path / name).mkdir()
+        monkeypatch.chdir(tmp_path / name)
+        seed = 1 if name == "c" else 0
+        metrics = train(tiny_config(f"seed={seed}"))
+        results.append({k: v for k, v in metrics.items() if "per_s" not in k})
+    assert results[0] == results[1]
+    assert results[0] != results[2]
+
+
+def test_nan_loss_stops_with_a_checkpoint_naming_the_term(train, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(FloatingPointError, match="loss_critic is not finite at iteration 1"):
+        train(tiny_config("loss.critic_coeff=nan"))
+    state = load_checkpoint(tmp_path / "checkpoints" / "nan_iteration1.pt")
+    assert state["iteration"] == 1
+    assert math.isnan(state["loss"]["critic_coeff"].item())

@@ -1,0 +1,45 @@
+"""Training plumbing shared by the examples: builders, update step, metrics, checkpoints."""
+from torchrl_prd.training.builders import (
+    env_dims,
+    frames_per_batch,
+    make_actor,
+    make_collector,
+    make_loss,
+    make_target_updater,
+    make_task_env,
+    make_threshold_schedule,
+    start_batch,
+)
+from torchrl_prd.training.checkpoint import (
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from torchrl_prd.training.config import ConfigError, validate_config
+from torchrl_prd.training.metrics import episode_metrics, evaluate, relevance_metrics
+from torchrl_prd.training.update import make_optimizers, NonFiniteLossError, optimise
+
+__all__ = [
+    "ConfigError",
+    "NonFiniteLossError",
+    "env_dims",
+    "episode_metrics",
+    "evaluate",
+    "frames_per_batch",
+    "load_checkpoint",
+    "make_actor",
+    "make_collector",
+    "make_loss",
+    "make_optimizers",
+    "make_target_updater",
+    "make_task_env",
+    "make_threshold_schedule",
+    "optimise",
+    "relevance_metrics",
+    "rng_state",
+    "save_checkpoint",
+    "set_rng_state",
+    "start_batch",
+    "validate_config",
+]

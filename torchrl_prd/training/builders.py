@@ -1,0 +1,157 @@
+"""Config -> TorchRL objects: the pieces every training example assembles the same way."""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule, SoftUpdate
+
+from torchrl_prd.envs import make_env
+from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
+from torchrl_prd.objectives import COMAIndivLoss, COMALoss, LinearSchedule, PRDLoss
+
+__all__ = [
+    "env_dims",
+    "make_task_env",
+    "make_actor",
+    "make_loss",
+    "make_threshold_schedule",
+    "make_target_updater",
+    "make_collector",
+    "frames_per_batch",
+    "start_batch",
+]
+
+
+def make_task_env(cfg: DictConfig, *, num_envs: int, seed: int | None) -> EnvBase:
+    """The task of ``cfg.task`` with ``num_envs`` vectorised copies on ``cfg.device``."""
+    return make_env(
+        cfg.task.name,
+        num_envs=num_envs,
+        device=cfg.device,
+        seed=seed,
+        max_steps=cfg.task.max_steps,
+        n_agents=cfg.task.n_agents,
+        **cfg.task.kwargs,
+    )
+
+
+def env_dims(env: EnvBase) -> tuple[int, int, int]:
+    """``(n_agents, observation_dim, n_actions)`` of a task environment."""
+    n_agents, obs_dim = env.observation_spec["agents", "observation"].shape[-2:]
+    n_actions = env.full_action_spec["agents", "action"].space.n
+    return int(n_agents), int(obs_dim), int(n_actions)
+
+
+def make_actor(cfg: DictConfig, env: EnvBase):
+    """The paper's shared-parameter actor over [own obs, others' obs]."""
+    n_agents, obs_dim, n_actions = env_dims(env)
+    return make_prd_actor(
+        n_agents, obs_dim, n_actions, num_cells=tuple(cfg.model.actor_cells)
+    ).to(cfg.device)
+
+
+def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
+    """The algorithm's loss with its critic and value estimator (DESIGN §7)."""
+    algo = cfg.algorithm
+    n_agents, obs_dim, n_actions = env_dims(env)
+    common: dict[str, Any] = dict(
+        entropy_coeff=cfg.loss.entropy_coeff, critic_coeff=cfg.loss.critic_coeff
+    )
+    if algo.loss == "prd":
+        critic = PRDCritic(
+            n_agents=n_agents,
+            observation_dim=obs_dim,
+            n_actions=n_actions,
+            embed_dim=cfg.model.critic_embed_dim,
+            hidden_dim=cfg.model.critic_hidden_dim,
+        )
+        loss = PRDLoss(
+            actor,
+            critic.to(cfg.device),
+            mode=algo.mode,
+            relevance_threshold=algo.relevance_threshold.start,
+            team_reward=algo.team_reward,
+            clip_epsilon=algo.clip_epsilon,
+            **common,
+        )
+        loss.make_value_estimator(
+            gamma=cfg.loss.gamma, lmbda=algo.gae_lambda, critic_lmbda=algo.critic_lambda
+        )
+        return loss
+    critic_cls, loss_cls = {
+        "coma": (COMACritic, COMALoss),
+        "coma_indiv": (COMAIndivCritic, COMAIndivLoss),
+    }[algo.loss]
+    critic = critic_cls(
+        n_agents=n_agents,
+        observation_dim=obs_dim,
+        n_actions=n_actions,
+        num_cells=(cfg.model.critic_hidden_dim,) * 2,
+    ).to(cfg.device)
+    loss = loss_cls(actor, critic, **common)
+    loss.make_value_estimator(gamma=cfg.loss.gamma, lmbda=algo.critic_lambda)
+    return loss
+
+
+def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule | None:
+    """ε from start to end over ``episodes`` episodes (paper: 0 -> 0.01 over 15k); PRD only."""
+    schedule = cfg.algorithm.get("relevance_threshold")
+    if not isinstance(loss, PRDLoss) or schedule is None:
+        return None
+    return LinearSchedule(
+        loss, start=schedule.start, end=schedule.end, num_steps=schedule.episodes
+    )
+
+
+def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate | None:
+    """COMA's target critic follows the online one with a soft update of rate ``tau``."""
+    tau = cfg.algorithm.get("target_update_tau")
+    return None if tau is None else SoftUpdate(loss, tau=tau)
+
+
+def frames_per_batch(cfg: DictConfig) -> int:
+    """Whole episodes per iteration: every env (of every worker) runs one full episode."""
+    return cfg.collector.num_envs * cfg.collector.num_workers * cfg.task.max_steps
+
+
+def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):
+    """A vectorised collector of ``iterations`` batches of whole episodes.
+
+    Call :func:`start_batch` before each batch: it fixes the batch's RNG stream and start
+    states, so a resumed run collects exactly what an uninterrupted one would.
+    """
+    kwargs = dict(
+        frames_per_batch=frames_per_batch(cfg),
+        total_frames=frames_per_batch(cfg) * iterations,
+        device=cfg.device,
+        auto_register_policy_transforms=False,  # the policy is stateless
+    )
+
+    def create_env():
+        return make_task_env(cfg, num_envs=cfg.collector.num_envs, seed=seed)
+
+    if cfg.collector.num_workers > 1:
+        # workers seed their own envs; exact resumption holds for the in-process collector
+        return MultiSyncCollector(
+            [create_env] * cfg.collector.num_workers, policy, cat_results=0, **kwargs
+        )
+    return Collector(create_env(), policy, **kwargs)
+
+
+
+def start_batch(collector, seed: int, iteration: int) -> None:
+    """Seed torch for batch ``iteration`` and reset the collector's envs from that seed.
+
+    A batch then depends only on ``(seed, iteration)`` and the parameters, not on the RNG
+    draws of earlier batches (whose auto-resets happen inside the collector).
+    """
+    batch_seed = seed * 1_000_003 + iteration
+    env = getattr(collector, "env", None)  # in-process collectors only
+    if env is not None:
+        env.set_seed(batch_seed)  # VMAS spawns draw from VMAS's own random state
+    torch.manual_seed(batch_seed)  # policy sampling
+    collector.reset()

@@ -1,0 +1,54 @@
+"""What a training iteration reports: episode rewards, task infos, relevant-set recovery."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_prd.analysis import relevant_set_precision_recall
+from torchrl_prd.objectives import PRDLoss
+
+__all__ = ["episode_metrics", "relevance_metrics", "evaluate"]
+
+
+def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> dict[str, float]:
+    """Mean team reward of the episodes that ended in ``data``, per-agent reward and infos.
+
+    The team reward of an episode is the sum over agents of their episode rewards (the
+    quantity the paper plots); ``info/<name>`` are per-step, per-agent means.
+    """
+    done = data["next", "done"].squeeze(-1)
+    episode_reward = data["next", "agents", "episode_reward"][done]  # [episodes, M, 1]
+    metrics = {}
+    if episode_reward.numel():
+        team = episode_reward.sum((-2, -1))
+        metrics[f"{prefix}/episode_reward"] = team.mean().item()
+        metrics[f"{prefix}/episode_reward_std"] = team.std(unbiased=False).item()
+        metrics[f"{prefix}/episode_reward_per_agent"] = episode_reward.mean().item()
+    for name in info_keys:
+        key = ("next", "agents", "info", name)
+        if key in data.keys(True, True):
+            metrics[f"{prefix}/info/{name}"] = data[key].float().mean().item()
+    return metrics
+
+
+def relevance_metrics(
+    loss: PRDLoss, data: TensorDictBase, influence: torch.Tensor
+) -> dict[str, float]:
+    """Size of the learned relevant sets ``w_ij > ε`` and their precision/recall vs the task."""
+    relevant = loss.relevant_set(data)
+    precision, recall = relevant_set_precision_recall(relevant, influence)
+    return {
+        "train/relevance/set_size": relevant.float().sum(-1).mean().item(),
+        "train/relevance/precision": precision,
+        "train/relevance/recall": recall,
+    }
+
+
+@torch.no_grad()
+def evaluate(env: EnvBase, policy, max_steps: int, info_keys: list[str]) -> dict[str, float]:
+    """One deterministic (greedy-action) episode in every env of ``env``."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(max_steps, policy, break_when_any_done=False)
+    return episode_metrics(rollout, info_keys, prefix="eval")
