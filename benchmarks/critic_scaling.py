@@ -30,8 +30,8 @@ def naive_forward(net, obs, action, probs):
     e = net.state_embed(obs)
     w = net.attention(e)  # [T, M(k), M(j)]
     M = obs.shape[-2]
-    u_act = net.attention_value(torch.cat([e, action], -1))
-    u_pol = net.attention_value(torch.cat([e, probs], -1))
+    u_act = net.attention_values(net.value_state(e), action)
+    u_pol = net.attention_values(net.value_state(e), probs)
     is_i = torch.eye(M, dtype=torch.bool).view(1, M, M, 1)  # [1, M(i), M(k), 1]
     u = torch.where(is_i, u_pol.unsqueeze(-3), u_act.unsqueeze(-3))  # [T, M(i), M(k), d]
     weighted = w.unsqueeze(-3).unsqueeze(-1) * u.unsqueeze(-2)  # [T, M(i), M(k), M(j), d]

@@ -22,8 +22,11 @@ collector:
 
 model:
   actor_cells: [128, 128]
-  critic_embed_dim: 128   # PRD critic: embeddings, keys, queries, values
-  critic_hidden_dim: 128  # PRD critic: output MLP; COMA critics: hidden width
+  prd_critic:
+    embed_dim: 128        # embeddings, keys, queries and values (paper: 128)
+    hidden_dim: null      # null: the paper's linear output layer; N: an MLP with N hidden units
+  coma_critic:
+    num_cells: [128, 128] # the COMA reference critic's MLP
 
 optim:
   actor_lr: 1.0e-3

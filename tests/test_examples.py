@@ -25,8 +25,8 @@ TINY = [
     "eval.episodes=2",
     "checkpoint.interval=1",
     "model.actor_cells=[16]",
-    "model.critic_embed_dim=8",
-    "model.critic_hidden_dim=8",
+    "model.prd_critic.embed_dim=8",
+    "model.coma_critic.num_cells=[8]",
     "progress_bar=false",
 ]
 

@@ -33,7 +33,7 @@ def naive_values(net, obs, action, probs):
     for i in range(M):
         acts = onehot.clone()
         acts[..., i, :] = probs[..., i, :]
-        u = net.attention_value(torch.cat([e, acts], -1))  # [*, M(k), d]
+        u = net.attention_values(net.value_state(e), acts)  # [*, M(k), d]
         for j in range(M):
             h = (w[..., :, j, None] * u).sum(-2)
             out[..., i, j, :] = net.head(torch.cat([h, e[..., j, :]], -1))
@@ -59,9 +59,10 @@ def test_shapes_and_columns_sum_to_one(batch):
     assert not torch.allclose(weight.sum(-1), torch.ones(*batch, M))  # rows do not
 
 
-def test_value_row_i_independent_of_action_i():
+@pytest.mark.parametrize("hidden_dim", [128, None])
+def test_value_row_i_independent_of_action_i(hidden_dim):
     torch.manual_seed(0)
-    critic = PRDCritic(M, OBS, A)
+    critic = PRDCritic(M, OBS, A, hidden_dim=hidden_dim)
     td = critic_input((3, 5))
     base = critic(td.clone())["agents", "pairwise_value"]
     for i in range(M):
@@ -74,9 +75,10 @@ def test_value_row_i_independent_of_action_i():
         assert (value[..., others, :, :] - base[..., others, :, :]).abs().max() > 1e-6
 
 
-def test_matches_naive_materialised_formulation():
+@pytest.mark.parametrize("hidden_dim", [16, None])
+def test_matches_naive_materialised_formulation(hidden_dim):
     torch.manual_seed(1)
-    critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=16)
+    critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=hidden_dim)
     td = critic_input((2, 3))
     out = critic(td.clone())["agents", "pairwise_value"]
     a = td["agents"]

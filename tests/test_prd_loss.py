@@ -260,3 +260,26 @@ def test_precomputed_advantage_is_reused_by_forward():
     scaled["agents", "pairwise_advantage"] = 2 * with_adv["agents", "pairwise_advantage"]
     torch.testing.assert_close(loss(with_adv)["loss_objective"], expected)
     torch.testing.assert_close(loss(scaled)["loss_objective"], 2 * expected)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_shifted_bootstrap_equals_a_full_next_state_pass(batch, mlp_actor):
+    """V(s_{t+1}) read from row t+1 (plus the critic at episode ends) = the critic on every next step."""
+    torch.manual_seed(0)
+    loss = PRDLoss(mlp_actor(OBS, A), PRDCritic(M, OBS, A, embed_dim=8, hidden_dim=8))
+    td = _with_probs(loss, make_batch(batch, M, OBS, A, ends=ENDS))
+    estimator, done = loss.value_estimator, td["next", "done"]
+    time_dim = td.ndim - 1
+    value = estimator._critic(td.clone(False), None)["agents", "pairwise_value"]
+    shifted = estimator._next_value(td, value, done, time_dim, None)
+    full = estimator._next_value_all(td, done, time_dim, None)
+    torch.testing.assert_close(shifted, full)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_next_policy_read_from_next_row_equals_the_actor_on_next_observations(batch, mlp_actor):
+    loss = PRDLoss(mlp_actor(OBS, A), PRDCritic(M, OBS, A, embed_dim=8))
+    td = make_batch(batch, M, OBS, A, ends=ENDS)
+    written = _with_probs(loss, td)["next", "agents", "probs"]
+    expected = loss.actor_network.get_dist(td["next"]).probs
+    torch.testing.assert_close(written, expected)

@@ -6,4 +6,3 @@ name: coma
 loss: coma
 mode: null
 target_update_tau: 0.01
-relevance_threshold: null

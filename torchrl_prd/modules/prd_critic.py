@@ -39,7 +39,9 @@ class PRDCriticNet(nn.Module):
 
     Keyword Args:
         embed_dim (int): width d of embeddings, keys, queries and values. Defaults to 128.
-        hidden_dim (int): width of the output MLP's hidden layer. Defaults to 128.
+        hidden_dim (int, optional): width of the output MLP's hidden layer. Defaults to 128.
+            ``None`` makes the output a single linear layer, as in the paper; V_ij is then
+            ``A_j + w_ij c_i`` and costs O(M²) rather than O(M²·hidden) per step.
         activation_class (type): activation of every MLP (parameter-free). Defaults to
             ``nn.LeakyReLU``.
         pair_chunk_elements (int): most elements of the per-pair hidden layer built at once.
@@ -52,7 +54,7 @@ class PRDCriticNet(nn.Module):
         n_actions: int,
         *,
         embed_dim: int = 128,
-        hidden_dim: int = 128,
+        hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
     ):
@@ -70,17 +72,25 @@ class PRDCriticNet(nn.Module):
         self.state_embed = nn.Sequential(nn.Linear(observation_dim, embed_dim), activation_class())
         self.key = nn.Linear(embed_dim, embed_dim, bias=False)
         self.query = nn.Linear(embed_dim, embed_dim, bias=False)
-        self.attention_value = nn.Sequential(
-            nn.Linear(embed_dim + n_actions, embed_dim), activation_class()
-        )
-        self.head = nn.Sequential(
-            nn.Linear(2 * embed_dim, hidden_dim), activation_class(), nn.Linear(hidden_dim, 1)
-        )
+        # f([e_k, a_k]) = act(W_e e_k + W_a a_k + b): the state part is shared by u^act, u^pol
+        self.value_state = nn.Linear(embed_dim, embed_dim)
+        self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
+        self.value_activation = activation_class()
+        if hidden_dim is None:
+            self.head = nn.Linear(2 * embed_dim, 1)
+        else:
+            self.head = nn.Sequential(
+                nn.Linear(2 * embed_dim, hidden_dim), activation_class(), nn.Linear(hidden_dim, 1)
+            )
 
     def attention(self, embedding: torch.Tensor) -> torch.Tensor:
         """``W[..., k, j] = w_kj``: softmax over k (dim -2) of ``q_j · κ_k / sqrt(d)``."""
         scores = self.key(embedding) @ self.query(embedding).transpose(-1, -2)
         return torch.softmax(scores / math.sqrt(self.embed_dim), dim=-2)
+
+    def attention_values(self, state_value: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``u_k = f([e_k, a_k])`` from ``value_state(e_k)`` and a (one-hot or soft) action."""
+        return self.value_activation(state_value + self.value_action(action))
 
     def _pair_values(self, per_column, per_agent, weight, activation, last) -> torch.Tensor:
         """``V_ij = last(act(per_column_j + w_ij · per_agent_i)))`` ``[*B, M, M, 1]``, in chunks.
@@ -124,16 +134,23 @@ class PRDCriticNet(nn.Module):
             )
         embedding = self.state_embed(observation)  # [*B, M, d]
         weight = self.attention(embedding)  # [*B, M(k), M(j)]
-        u_act = self.attention_value(torch.cat([embedding, action], -1))  # [*B, M, d]
-        u_pol = self.attention_value(torch.cat([embedding, probs.to(embedding.dtype)], -1))
+        state_value = self.value_state(embedding)
+        u_act = self.attention_values(state_value, action)  # [*B, M, d]
+        u_pol = self.attention_values(state_value, probs.to(embedding.dtype))
         column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
         # g's first layer is linear, so apply it before expanding to pairs:
         # W [h_ij, e_j] = (W_h column_j + W_e e_j) + w_ij · W_h (u_i^pol − u_i^act)
-        first, activation, last = self.head
+        first = self.head if isinstance(self.head, nn.Linear) else self.head[0]
         w_h, w_e = first.weight.split(self.embed_dim, dim=-1)
         per_column = column @ w_h.T + embedding @ w_e.T + first.bias  # [*B, M(j), H]
         per_agent = (u_pol - u_act) @ w_h.T  # [*B, M(i), H]
-        value = self._pair_values(per_column, per_agent, weight, activation, last)
+        if first is self.head:  # linear output: H = 1, the pair expansion is the value
+            value = torch.addcmul(
+                per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2)
+            )
+        else:
+            _, activation, last = self.head
+            value = self._pair_values(per_column, per_agent, weight, activation, last)
         return value, weight
 
 
@@ -165,7 +182,8 @@ class PRDCritic(TensorDictModule):
 
     Keyword Args:
         embed_dim (int): embedding width d (paper: 128).
-        hidden_dim (int): hidden width of the output MLP.
+        hidden_dim (int, optional): hidden width of the output MLP; ``None`` for the paper's
+            single linear output layer (much cheaper per pair).
         activation_class (type): MLP activation (parameter-free).
         pair_chunk_elements (int): most elements of the per-pair hidden layer built at once
             (bounds memory on large batches).
@@ -190,7 +208,7 @@ class PRDCritic(TensorDictModule):
         n_actions: int,
         *,
         embed_dim: int = 128,
-        hidden_dim: int = 128,
+        hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
         group: str = "agents",
@@ -210,6 +228,11 @@ class PRDCritic(TensorDictModule):
             out_keys=[(group, "pairwise_value"), (group, "attention_weight")],
         )
         self.group = group
+
+    def attention_weight(self, tensordict) -> torch.Tensor:
+        """``w_ij`` ``[*B, M, M]`` from the observations alone (no values computed)."""
+        observation = tensordict.get(self.in_keys[0])
+        return self.module.attention(self.module.state_embed(observation))
 
     @property
     def n_agents(self) -> int:

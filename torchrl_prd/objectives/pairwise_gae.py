@@ -19,7 +19,9 @@ from torchrl.objectives.value.advantages import ValueEstimatorBase
 from torchrl_prd.objectives.utils import get_checked, onehot_actions
 from torchrl_prd.objectives.value import (
     bootstrap_action_input,
+    continues,
     gae,
+    shift_to_next,
     td_lambda_return,
     time_dim_of,
 )
@@ -119,34 +121,29 @@ class PairwiseGAE(ValueEstimatorBase):
         params: TensorDictBase | None = None,
         target_params: TensorDictBase | None = None,
         time_dim: int | None = None,
+        value: torch.Tensor | None = None,
     ) -> TensorDictBase:
+        """Write ``Â_ij`` and the TD(λ') targets into ``tensordict``.
+
+        ``value``: the critic's ``V_ij(s_t)`` if the caller has just computed it (with the
+        same parameters); it is otherwise computed here, with the attention weights.
+        """
         keys = self.tensor_keys
         time_dim = time_dim_of(tensordict) if time_dim is None else time_dim
-        next_td = tensordict.get("next").clone(False)
         done = get_checked(tensordict, ("next", keys.done), what="done flags [*B, 1]")
         terminated = get_checked(
             tensordict, ("next", keys.terminated), what="terminated flags [*B, 1]"
         )
-        probs = get_checked(tensordict, keys.probs, what="policy probabilities [*B, M, A]")
-        action = onehot_actions(
-            get_checked(tensordict, keys.action, what="actions [*B, M]"),
-            probs.shape[-1],
-            batch_shape=probs.shape[:-1],
-            key=keys.action,
-        )
-        next_probs = get_checked(next_td, keys.probs, what="next policy probabilities")
-        next_td.set(keys.action, bootstrap_action_input(action, next_probs, done, time_dim))
+        if value is None:
+            value = self._critic(tensordict, params).get(keys.value)
+        if target_params is None:
+            next_value = self._next_value(tensordict, value.detach(), done, time_dim, params)
+        else:  # a target network: every bootstrap value comes from it
+            next_value = self._next_value_all(tensordict, done, time_dim, target_params)
 
-        self._critic(tensordict, params)
-        value = tensordict.get(keys.value)
-        # the bootstrap uses the target network when there is one (none for PRD-AC)
-        next_value = self._critic(
-            next_td, target_params if target_params is not None else params
-        ).get(keys.value)
-
-        reward = self.stream_rewards(tensordict)
         # [*B, M, M, 1]: TD(λ) returns and GAE of r_j against V_ij for every pair
-        reward = reward.expand(value.shape)
+        reward = self.stream_rewards(tensordict).expand(value.shape)
+        value = value.detach()
         advantage = gae(
             self.gamma, self.lmbda, value, next_value, reward, done, terminated, time_dim=time_dim
         )
@@ -156,6 +153,35 @@ class PairwiseGAE(ValueEstimatorBase):
         tensordict.set(keys.advantage, advantage)
         tensordict.set(keys.value_target, value_target)
         return tensordict
+
+    def _next_value(self, tensordict, value, done, time_dim, params) -> torch.Tensor:
+        """``V_ij(s_{t+1}, a_{t+1}^{-i})``: row t+1's value where the trajectory continues.
+
+        Only the other rows (truncations, the batch's edge) need the critic, on the next
+        observation with the policy's probabilities as a soft action.
+        """
+        keys = self.tensor_keys
+        boundary = ~continues(done, time_dim)
+        next_value = shift_to_next(value, time_dim).clone()
+        boundary_td = tensordict.get("next")[boundary]
+        next_probs = get_checked(boundary_td, keys.probs, what="next policy probabilities")
+        boundary_td.set(keys.action, next_probs)
+        next_value[boundary] = self._critic(boundary_td, params).get(keys.value)
+        return next_value
+
+    def _next_value_all(self, tensordict, done, time_dim, params) -> torch.Tensor:
+        keys = self.tensor_keys
+        next_td = tensordict.get("next").clone(False)
+        probs = get_checked(tensordict, keys.probs, what="policy probabilities [*B, M, A]")
+        action = onehot_actions(
+            get_checked(tensordict, keys.action, what="actions [*B, M]"),
+            probs.shape[-1],
+            batch_shape=probs.shape[:-1],
+            key=keys.action,
+        )
+        next_probs = get_checked(next_td, keys.probs, what="next policy probabilities")
+        next_td.set(keys.action, bootstrap_action_input(action, next_probs, done, time_dim))
+        return self._critic(next_td, params).get(keys.value)
 
     def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
         """TD(λ') targets only; see :meth:`forward`."""

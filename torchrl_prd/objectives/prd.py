@@ -16,6 +16,7 @@ from torchrl.objectives.utils import (
 
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.utils import explained_variance, get_checked
+from torchrl_prd.objectives.value import continues, shift_to_next, time_dim_of
 
 __all__ = ["PRDLoss", "PRD_MODES"]
 
@@ -252,13 +253,23 @@ class PRDLoss(LossModule):
             )
 
     def _write_probs(self, tensordict: TensorDictBase):
-        """Write π (detached) at ``s_t`` and ``s_{t+1}`` for the critic; return the dist at ``s_t``."""
+        """Write π (detached) at ``s_t`` and ``s_{t+1}`` for the critic; return the dist at ``s_t``.
+
+        ``π(s_{t+1})`` is row t+1's policy wherever the trajectory continues, so the actor
+        only runs on the next observations at episode ends and the batch's edge.
+        """
         with self.actor_network_params.to_module(self.actor_network):
             dist = self.actor_network.get_dist(tensordict)
+            probs = dist.probs.detach()
+            done = get_checked(tensordict, ("next", self.tensor_keys.done), what="done flags")
+            time_dim = time_dim_of(tensordict)
+            boundary = ~continues(done, time_dim)
+            next_probs = shift_to_next(probs, time_dim).clone()
             with torch.no_grad():
-                next_dist = self.actor_network.get_dist(tensordict.get("next"))
-        tensordict.set(self.tensor_keys.probs, dist.probs.detach())
-        tensordict.set(unravel_key(("next", self.tensor_keys.probs)), next_dist.probs)
+                boundary_td = tensordict.get("next")[boundary]
+                next_probs[boundary] = self.actor_network.get_dist(boundary_td).probs
+        tensordict.set(self.tensor_keys.probs, probs)
+        tensordict.set(unravel_key(("next", self.tensor_keys.probs)), next_probs)
         return dist
 
     def credit_gate(self, attention_weight: torch.Tensor) -> torch.Tensor:
@@ -297,12 +308,14 @@ class PRDLoss(LossModule):
         """
         tensordict = tensordict.clone(False)
         self._check_agents(tensordict)
-        self._write_probs(tensordict)
-        with self._cached_critic_network_params_detached.to_module(
-            self.critic_network, preserve_module_state=False
-        ):
-            self.critic_network(tensordict)
-        weight = tensordict.get(self.tensor_keys.attention_weight)
+        params = self._cached_critic_network_params_detached
+        attention = getattr(self.critic_network, "attention_weight", None)
+        with params.to_module(self.critic_network, preserve_module_state=False):
+            if attention is not None:  # PRDCritic: the weights alone skip the values
+                weight = attention(tensordict)
+            else:
+                self._write_probs(tensordict)
+                weight = self.critic_network(tensordict).get(self.tensor_keys.attention_weight)
         return weight > (self.relevance_threshold if threshold is None else threshold)
 
     def agent_advantage(
@@ -317,13 +330,24 @@ class PRDLoss(LossModule):
         gate = self.credit_gate(attention_weight)
         return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2), gate
 
-    def loss_critic(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Huber loss of ``V_ij`` against the TD(λ) target, and its explained variance."""
+    def _critic_values(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``V_ij`` (with gradients into the critic) and ``w_ij`` on ``tensordict``'s steps."""
+        with self.critic_network_params.to_module(self.critic_network):
+            out = self.critic_network(tensordict.copy())
+        return out.get(self.tensor_keys.value), out.get(self.tensor_keys.attention_weight)
+
+    def loss_critic(
+        self, tensordict: TensorDictBase, value: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Huber loss of ``V_ij`` against the TD(λ) target, and its explained variance.
+
+        ``value`` is the critic's output on ``tensordict`` if already computed.
+        """
         target = get_checked(
             tensordict, self.tensor_keys.value_target, what="pairwise TD(lambda) targets"
         )
-        with self.critic_network_params.to_module(self.critic_network):
-            value = self.critic_network(tensordict.copy()).get(self.tensor_keys.value)
+        if value is None:
+            value, _ = self._critic_values(tensordict)
         loss = distance_loss(value, target.detach(), loss_function=self.loss_critic_type)
         return self.critic_coeff * loss, explained_variance(value, target)
 
@@ -332,12 +356,15 @@ class PRDLoss(LossModule):
         tensordict = tensordict.clone(False)
         self._check_agents(tensordict)
         dist = self._write_probs(tensordict)
+        # one critic pass serves the critic loss and, detached, the advantages
+        value, weight = self._critic_values(tensordict)
         if tensordict.get(self.tensor_keys.advantage, None) is None:
-            self.value_estimator(tensordict, params=self._cached_critic_network_params_detached)
+            self.value_estimator(
+                tensordict, params=self._cached_critic_network_params_detached, value=value
+            )
+        else:  # precomputed (e.g. PPO epochs): keep the gate that came with the advantage
+            weight = tensordict.get(self.tensor_keys.attention_weight, weight)
         pairwise_advantage = tensordict.get(self.tensor_keys.advantage)
-        weight = get_checked(
-            tensordict, self.tensor_keys.attention_weight, what="critic attention weights"
-        )
         advantage, gate = self.agent_advantage(pairwise_advantage.detach(), weight)
 
         action = tensordict.get(self.tensor_keys.action)
@@ -354,7 +381,7 @@ class PRDLoss(LossModule):
             gain = torch.minimum(ratio * advantage, clipped * advantage)
             td_out.set("clip_fraction", (clipped != ratio).float().mean())
         entropy = dist.entropy().unsqueeze(-1)
-        loss_critic, ev = self.loss_critic(tensordict)
+        loss_critic, ev = self.loss_critic(tensordict, value)
 
         td_out.set("loss_objective", -gain)
         td_out.set("loss_entropy", -self.entropy_coeff * entropy)

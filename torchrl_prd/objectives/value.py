@@ -26,6 +26,7 @@ __all__ = [
     "gae",
     "td_lambda_return",
     "shift_to_next",
+    "continues",
     "bootstrap_action_input",
 ]
 
@@ -124,13 +125,22 @@ def td_lambda_return(
     return fn(gamma, lmbda, next_value, reward, done, terminated, time_dim=time_dim)
 
 
-def shift_to_next(x: torch.Tensor, time_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``x[t+1]`` along ``time_dim`` and a bool ``[T]``-shaped mask of where ``t+1`` exists."""
-    T = x.shape[time_dim]
-    shifted = torch.roll(x, shifts=-1, dims=time_dim)
-    exists = torch.ones(T, dtype=torch.bool, device=x.device)
+def shift_to_next(x: torch.Tensor, time_dim: int) -> torch.Tensor:
+    """``x[t+1]`` along ``time_dim`` (the last step wraps around; mask it with :func:`continues`)."""
+    return torch.roll(x, shifts=-1, dims=time_dim)
+
+
+def continues(done: torch.Tensor, time_dim: int) -> torch.Tensor:
+    """Bool ``[*B, T]``: row ``t+1`` continues row ``t``'s trajectory (``t`` not last, not done).
+
+    ``done`` is the root ``("next", "done")`` ``[*B, T, 1]`` of contiguous collector data.
+    """
+    done = done.squeeze(-1)
+    exists = torch.ones(done.shape[time_dim], dtype=torch.bool, device=done.device)
     exists[-1] = False
-    return shifted, exists
+    view = [1] * done.ndim
+    view[time_dim] = -1
+    return exists.view(view) & ~done
 
 
 def bootstrap_action_input(
@@ -152,8 +162,5 @@ def bootstrap_action_input(
         done: root ``("next", "done")`` ``[*B, T, 1]``.
         time_dim: the root batch's time dimension.
     """
-    next_action, exists = shift_to_next(action_onehot, time_dim)
-    view = [1] * action_onehot.ndim
-    view[time_dim] = -1
-    continues = exists.view(view) & ~expand_as_value(done, action_onehot[..., :1], "done")
-    return torch.where(continues, next_action, next_probs)
+    cont = continues(done, time_dim)[..., None, None]
+    return torch.where(cont, shift_to_next(action_onehot, time_dim), next_probs)

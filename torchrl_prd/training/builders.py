@@ -66,8 +66,8 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             n_agents=n_agents,
             observation_dim=obs_dim,
             n_actions=n_actions,
-            embed_dim=cfg.model.critic_embed_dim,
-            hidden_dim=cfg.model.critic_hidden_dim,
+            embed_dim=cfg.model.prd_critic.embed_dim,
+            hidden_dim=cfg.model.prd_critic.hidden_dim,
         )
         loss = PRDLoss(
             actor,
@@ -90,7 +90,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
         n_agents=n_agents,
         observation_dim=obs_dim,
         n_actions=n_actions,
-        num_cells=(cfg.model.critic_hidden_dim,) * 2,
+        num_cells=tuple(cfg.model.coma_critic.num_cells),
     ).to(cfg.device)
     loss = loss_cls(actor, critic, **common)
     loss.make_value_estimator(gamma=cfg.loss.gamma, lmbda=algo.critic_lambda)
