@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import subprocess
 import sys
 import time
@@ -115,10 +116,14 @@ def available_bytes() -> int:
 
 
 def measure(impl: str, M: int, repeats: int) -> dict | None:
+    # a fixed mmap threshold makes glibc return every freed large block to the OS, so the
+    # resident set tracks live memory (otherwise the warm-up's freed blocks stay resident)
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
     proc = subprocess.run(
         [sys.executable, __file__, "--single", impl, str(M), "--repeats", str(repeats)],
         capture_output=True,
         text=True,
+        env=env,
     )
     if proc.returncode != 0:  # e.g. killed for memory
         return None

@@ -23,8 +23,9 @@ from tqdm import tqdm
 from torchrl_prd.envs import influence_graph, task_info_keys
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
-    evaluate,
     episode_metrics,
+    evaluate,
+    flat_hparams,
     load_checkpoint,
     make_actor,
     make_collector,
@@ -85,7 +86,7 @@ def train(cfg: DictConfig) -> dict[str, float]:  # noqa: C901 - reads top to bot
         },
     )
     if start is None:
-        logger.log_hparams(cfg)
+        logger.log_hparams(flat_hparams(cfg))
 
     # Collector: `iterations` batches of whole episodes, one update per batch
     remaining = cfg.collector.iterations - iteration

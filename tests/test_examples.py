@@ -137,3 +137,13 @@ def test_nan_loss_stops_with_a_checkpoint_naming_the_term(train, tmp_path, monke
     state = load_checkpoint(tmp_path / "checkpoints" / "nan_iteration1.pt")
     assert state["iteration"] == 1
     assert math.isnan(state["loss"]["critic_coeff"].item())
+
+
+@pytest.mark.parametrize("backend", ["tensorboard", "wandb"])
+def test_other_loggers(train, tmp_path, monkeypatch, backend):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    train(tiny_config(f"logger={backend}", "eval.interval=0"))
+    pattern = "events.out.tfevents.*" if backend == "tensorboard" else "offline-run-*"
+    assert list((tmp_path / "logs").rglob(pattern)), sorted(tmp_path.rglob("*"))

@@ -20,7 +20,7 @@ Layouts: ``Q`` is ``[*B, M, A]`` (COMA, ``[..., i, b]``) or ``[*B, M, M, A]`` (C
 from __future__ import annotations
 
 import contextlib
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
@@ -36,7 +36,12 @@ from torchrl.objectives.utils import (
 )
 from torchrl.objectives.value import ValueEstimatorBase
 
-from torchrl_prd.objectives.utils import explained_variance, get_checked, onehot_actions
+from torchrl_prd.objectives.utils import (
+    explained_variance,
+    get_checked,
+    group_keys,
+    onehot_actions,
+)
 from torchrl_prd.objectives.value import (
     bootstrap_action_input,
     td_lambda_return,
@@ -437,11 +442,7 @@ class _CounterfactualLoss(LossModule):
         self._in_keys = None
         self._group = group
         if group != "agents":
-            self.set_keys(**{
-                name: (group,) + key[1:]
-                for name, key in asdict(self.default_keys()).items()
-                if isinstance(key, tuple) and key[0] == "agents"
-            })
+            self.set_keys(**group_keys(self.default_keys, group))
         # Like PPO: take the action key from the actor (e.g. ("agents", "action")).
         sample_keys = getattr(self.actor_network, "dist_sample_keys", None)
         if sample_keys:

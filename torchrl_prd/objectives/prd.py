@@ -15,7 +15,7 @@ from torchrl.objectives.utils import (
 )
 
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
-from torchrl_prd.objectives.utils import explained_variance, get_checked
+from torchrl_prd.objectives.utils import explained_variance, get_checked, group_keys
 from torchrl_prd.objectives.value import continues, shift_to_next, time_dim_of
 
 __all__ = ["PRDLoss", "PRD_MODES"]
@@ -176,13 +176,7 @@ class PRDLoss(LossModule):
         self.register_coeff_buffer("entropy_coeff", float(entropy_coeff))
         self.register_coeff_buffer("critic_coeff", float(critic_coeff))
         if group != "agents":
-            self.set_keys(
-                **{
-                    name: (group, *key[1:])
-                    for name, key in vars(self.default_keys()).items()
-                    if isinstance(key, tuple) and key[0] == "agents"
-                }
-            )
+            self.set_keys(**group_keys(self.default_keys, group))
 
     # -- keys and value estimator ------------------------------------------------------------
 

@@ -5,7 +5,22 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 
-__all__ = ["MissingKeyError", "get_checked", "explained_variance", "onehot_actions"]
+__all__ = [
+    "MissingKeyError",
+    "get_checked",
+    "explained_variance",
+    "onehot_actions",
+    "group_keys",
+]
+
+
+def group_keys(default_keys, group: str) -> dict[str, tuple]:
+    """The ``set_keys`` renames that move a loss's default ``("agents", ...)`` keys to ``group``."""
+    return {
+        name: (group, *key[1:])
+        for name, key in vars(default_keys()).items()
+        if isinstance(key, tuple) and key[0] == "agents"
+    }
 
 
 class MissingKeyError(KeyError):

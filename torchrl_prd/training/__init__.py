@@ -17,7 +17,12 @@ from torchrl_prd.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_prd.training.config import ConfigError, validate_config
-from torchrl_prd.training.metrics import episode_metrics, evaluate, relevance_metrics
+from torchrl_prd.training.metrics import (
+    episode_metrics,
+    evaluate,
+    flat_hparams,
+    relevance_metrics,
+)
 from torchrl_prd.training.update import make_optimizers, NonFiniteLossError, optimise
 
 __all__ = [
@@ -26,6 +31,7 @@ __all__ = [
     "env_dims",
     "episode_metrics",
     "evaluate",
+    "flat_hparams",
     "frames_per_batch",
     "load_checkpoint",
     "make_actor",

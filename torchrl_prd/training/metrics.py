@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import torch
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -9,7 +10,23 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_prd.analysis import relevant_set_precision_recall
 from torchrl_prd.objectives import PRDLoss
 
-__all__ = ["episode_metrics", "relevance_metrics", "evaluate"]
+__all__ = ["episode_metrics", "relevance_metrics", "evaluate", "flat_hparams"]
+
+
+def flat_hparams(cfg: DictConfig) -> dict[str, int | float | str | bool]:
+    """``{"a.b": value}`` with scalar values, the form every TorchRL logger's hparams accept."""
+    flat = _flatten(OmegaConf.to_container(cfg, resolve=True))
+    return {k: v if isinstance(v, (int, float, str, bool)) else str(v) for k, v in flat.items()}
+
+
+def _flatten(tree, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> dict[str, float]:
