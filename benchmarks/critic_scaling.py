@@ -37,8 +37,7 @@ def naive_forward(net, obs, action, probs):
     u = torch.where(is_i, u_pol.unsqueeze(-3), u_act.unsqueeze(-3))  # [T, M(i), M(k), d]
     weighted = w.unsqueeze(-3).unsqueeze(-1) * u.unsqueeze(-2)  # [T, M(i), M(k), M(j), d]
     hidden = weighted.sum(-3)  # [T, M(i), M(j), d]
-    reward_agent = e.unsqueeze(-3).expand_as(hidden)
-    return net.head(torch.cat([hidden, reward_agent], -1))
+    return net.head(hidden)
 
 
 def inputs(M: int, seed: int = 0):

@@ -34,7 +34,7 @@ SCALES = {
 }
 FIG2_TASKS = ["paired_agents", "collision_v1", "collision_v2", "collision_v3", "social_dilemma",
               "factory"]
-FIG2_ALGORITHMS = "prd_ac,shared_ac,greedy_ac,coma"
+FIG2_ALGORITHMS = "prd_ac,prd_ac_self,shared_ac,greedy_ac,coma"
 FIG3_EXTRA = "shared_ac_mc,global_gae,coma_indiv"
 
 

@@ -36,7 +36,7 @@ def naive_values(net, obs, action, probs):
         u = net.attention_values(net.value_state(e), acts)  # [*, M(k), d]
         for j in range(M):
             h = (w[..., :, j, None] * u).sum(-2)
-            out[..., i, j, :] = net.head(torch.cat([h, e[..., j, :]], -1))
+            out[..., i, j, :] = net.head(h)
     return out
 
 

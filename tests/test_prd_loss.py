@@ -283,3 +283,18 @@ def test_next_policy_read_from_next_row_equals_the_actor_on_next_observations(ba
     written = _with_probs(loss, td)["next", "agents", "probs"]
     expected = loss.actor_network.get_dist(td["next"]).probs
     torch.testing.assert_close(written, expected)
+
+
+def test_keep_own_stream_forces_the_diagonal_only():
+    weight = torch.tensor([[0.001, 0.5, 0.3], [0.5, 0.002, 0.4], [0.499, 0.498, 0.3]])
+    for mode in ("prd", "prd_soft"):
+        plain = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(weight, A), mode=mode)
+        kept = PRDLoss(
+            make_actor(PerAgentLogits(M, A)), stub_critic(weight, A), mode=mode,
+            keep_own_stream=True,
+        )
+        gate, gate_kept = plain.credit_gate(weight), kept.credit_gate(weight)
+        off = ~torch.eye(M, dtype=torch.bool)
+        assert torch.equal(gate[off], gate_kept[off])
+        assert torch.equal(gate_kept.diagonal(), torch.ones(M))
+        assert gate.diagonal()[0] < 1

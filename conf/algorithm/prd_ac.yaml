@@ -2,6 +2,7 @@
 name: prd_ac
 loss: prd               # prd | coma | coma_indiv
 mode: prd               # prd | prd_soft | shared | greedy
+keep_own_stream: false  # true: always credit an agent with its own stream (g_ii = 1)
 team_reward: false
 gae_lambda: 0.98
 critic_lambda: 0.8

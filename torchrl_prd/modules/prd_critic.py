@@ -8,9 +8,11 @@ query ``q_k``, and one value per action input: ``u_k^act = f([e_k, onehot(a_k)])
 
 and the value of agent j's reward stream with agent i's action marginalised is
 
-    h_ij = Σ_k w_kj u_k^act + w_ij (u_i^pol − u_i^act)     V_ij = g([h_ij, e_j])
+    h_ij = Σ_k w_kj u_k^act + w_ij (u_i^pol − u_i^act)     V_ij = g(h_ij)
 
-i.e. the attention output of column j with agent i's action replaced by its policy. This is
+i.e. the attention output of column j with agent i's action replaced by its policy. Everything
+j's value knows, including j's own state, reaches it through attention: an agent whose
+actions matter to j must be attended to, which is what makes ``w_ij`` a relevance signal. This is
 the paper's critic computed in O(M²·d) memory; the research code materialises one attention
 output per i, a ``[*, M, M, M, d]`` tensor. ``V_ij`` is independent of ``a_i`` by construction:
 row i only sees ``u_i`` through ``u_i^pol``.
@@ -77,10 +79,10 @@ class PRDCriticNet(nn.Module):
         self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
         self.value_activation = activation_class()
         if hidden_dim is None:
-            self.head = nn.Linear(2 * embed_dim, 1)
+            self.head = nn.Linear(embed_dim, 1)
         else:
             self.head = nn.Sequential(
-                nn.Linear(2 * embed_dim, hidden_dim), activation_class(), nn.Linear(hidden_dim, 1)
+                nn.Linear(embed_dim, hidden_dim), activation_class(), nn.Linear(hidden_dim, 1)
             )
 
     def attention(self, embedding: torch.Tensor) -> torch.Tensor:
@@ -139,11 +141,10 @@ class PRDCriticNet(nn.Module):
         u_pol = self.attention_values(state_value, probs.to(embedding.dtype))
         column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
         # g's first layer is linear, so apply it before expanding to pairs:
-        # W [h_ij, e_j] = (W_h column_j + W_e e_j) + w_ij · W_h (u_i^pol − u_i^act)
+        # W h_ij + b = (W column_j + b) + w_ij · W (u_i^pol − u_i^act)
         first = self.head if isinstance(self.head, nn.Linear) else self.head[0]
-        w_h, w_e = first.weight.split(self.embed_dim, dim=-1)
-        per_column = column @ w_h.T + embedding @ w_e.T + first.bias  # [*B, M(j), H]
-        per_agent = (u_pol - u_act) @ w_h.T  # [*B, M(i), H]
+        per_column = first(column)  # [*B, M(j), H]
+        per_agent = (u_pol - u_act) @ first.weight.T  # [*B, M(i), H]
         if first is self.head:  # linear output: H = 1, the pair expansion is the value
             value = torch.addcmul(
                 per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2)

@@ -59,6 +59,10 @@ class PRDLoss(LossModule):
         relevance_threshold (float): ε of the hard relevant set, ≥ 0, schedulable
             (``loss.relevance_threshold = 0.005``; see :class:`~torchrl_prd.LinearSchedule`).
             Defaults to 0.01.
+        keep_own_stream (bool): in the PRD modes, always credit agent i with its own stream
+            (``g_ii = 1``) whatever its self-attention. The paper gates it like any other
+            stream; an agent that attention ignores then gets no gradient at all. Defaults to
+            ``False`` (the paper).
         team_reward (bool): replace every reward stream by the sum of all agents' rewards.
         clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
             float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
@@ -136,6 +140,7 @@ class PRDLoss(LossModule):
         *,
         mode: str = "prd",
         relevance_threshold: float = 0.01,
+        keep_own_stream: bool = False,
         team_reward: bool = False,
         clip_epsilon: float | None = None,
         entropy_coeff: float = 1e-3,
@@ -164,6 +169,7 @@ class PRDLoss(LossModule):
             )
         super().__init__()
         self.mode = mode
+        self.keep_own_stream = keep_own_stream
         self.team_reward = team_reward
         self.clip_epsilon = clip_epsilon
         self.loss_critic_type = loss_critic_type
@@ -269,10 +275,15 @@ class PRDLoss(LossModule):
     def credit_gate(self, attention_weight: torch.Tensor) -> torch.Tensor:
         """``g_ij`` ``[*B, M, M]`` of ``A_i = Σ_j g_ij Â_ij`` for the loss's mode."""
         w = attention_weight.detach()
-        if self.mode == "prd":
-            return (w > self.relevance_threshold).to(w.dtype)
-        if self.mode == "prd_soft":
-            return w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+        if self.mode in ("prd", "prd_soft"):
+            if self.mode == "prd":
+                gate = (w > self.relevance_threshold).to(w.dtype)
+            else:
+                gate = w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+            if self.keep_own_stream:
+                eye = torch.eye(w.shape[-1], dtype=torch.bool, device=w.device)
+                gate = gate.masked_fill(eye, 1.0)
+            return gate
         if self.mode == "shared":
             return torch.ones_like(w)
         return torch.eye(w.shape[-1], dtype=w.dtype, device=w.device).expand_as(w)

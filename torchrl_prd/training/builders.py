@@ -74,6 +74,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             critic.to(cfg.device),
             mode=algo.mode,
             relevance_threshold=algo.relevance_threshold.start,
+            keep_own_stream=algo.get("keep_own_stream", False),
             team_reward=algo.team_reward,
             clip_epsilon=algo.clip_epsilon,
             **common,
