@@ -8,6 +8,7 @@ memory (``VmHWM`` after a warm-up call and a peak reset, minus the memory before
 
     python benchmarks/critic_scaling.py              # M = 8, 30, 64 (+128 for PRDCritic)
     python benchmarks/critic_scaling.py --agents 8 30 --repeats 3
+    python benchmarks/critic_scaling.py --linear-head  # the paper's head, as training uses
 """
 from __future__ import annotations
 
@@ -48,10 +49,10 @@ def inputs(M: int, seed: int = 0):
     return obs, action.float(), probs
 
 
-def run_one(impl: str, M: int, repeats: int) -> dict:
+def run_one(impl: str, M: int, repeats: int, hidden_dim: int | None) -> dict:
     """Time forward+backward of one implementation; report its peak memory in MiB."""
     torch.manual_seed(0)
-    net = PRDCritic(M, OBS_DIM, N_ACTIONS).module
+    net = PRDCritic(M, OBS_DIM, N_ACTIONS, hidden_dim=hidden_dim).module
     obs, action, probs = inputs(M)
     forward = net if impl == "prd" else (lambda *x: naive_forward(net, *x))
 
@@ -95,9 +96,9 @@ def _reset_peak_rss() -> None:
         f.write("5")
 
 
-def check_agreement(M: int) -> float:
+def check_agreement(M: int, hidden_dim: int | None) -> float:
     torch.manual_seed(0)
-    net = PRDCritic(M, OBS_DIM, N_ACTIONS).module
+    net = PRDCritic(M, OBS_DIM, N_ACTIONS, hidden_dim=hidden_dim).module
     obs, action, probs = inputs(M)
     with torch.no_grad():
         return (net(obs, action, probs)[0] - naive_forward(net, obs, action, probs)).abs().max().item()
@@ -114,12 +115,10 @@ def available_bytes() -> int:
     return int(info["MemAvailable"].split()[0]) * 1024
 
 
-def measure(impl: str, M: int, repeats: int) -> dict | None:
-    # a fixed mmap threshold makes glibc return every freed large block to the OS, so the
-    # resident set tracks live memory (otherwise the warm-up's freed blocks stay resident)
-    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
+def _run_single(impl: str, M: int, repeats: int, hidden: int | None, env: dict) -> dict | None:
+    head = ["--hidden-dim", str(hidden)] if hidden is not None else ["--linear-head"]
     proc = subprocess.run(
-        [sys.executable, __file__, "--single", impl, str(M), "--repeats", str(repeats)],
+        [sys.executable, __file__, "--single", impl, str(M), "--repeats", str(repeats), *head],
         capture_output=True,
         text=True,
         env=env,
@@ -129,19 +128,40 @@ def measure(impl: str, M: int, repeats: int) -> dict | None:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def measure(impl: str, M: int, repeats: int, hidden: int | None) -> dict | None:
+    """Time in a plain process; peak memory in one where glibc unmaps every freed large block.
+
+    A fixed mmap threshold makes the resident set track live memory (otherwise the warm-up's
+    freed blocks stay resident), but it slows allocation-heavy code, so it is not timed.
+    """
+    timed = _run_single(impl, M, repeats, hidden, dict(os.environ))
+    sized = _run_single(impl, M, 1, hidden, {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
+    if timed is None or sized is None:
+        return None
+    return {"time_s": timed["time_s"], "peak_mib": sized["peak_mib"]}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[8, 30, 64])
     parser.add_argument("--prd-only-agents", type=int, nargs="*", default=[128])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--hidden-dim", type=int, default=128,
+                        help="width of the critic's output MLP (PRDCritic's default)")
+    parser.add_argument("--linear-head", action="store_true",
+                        help="the paper's single linear output layer (hidden_dim=None), as the "
+                        "training config uses")
     parser.add_argument("--single", nargs=2, metavar=("IMPL", "M"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    hidden = None if args.linear_head else args.hidden_dim
     if args.single:
-        print(json.dumps(run_one(args.single[0], int(args.single[1]), args.repeats)))
+        print(json.dumps(run_one(args.single[0], int(args.single[1]), args.repeats, hidden)))
         return
 
     torch.set_num_threads(torch.get_num_threads())
-    print(f"PRDCritic vs naive [T, M, M, M, d] critic; T={T}, d=128, obs={OBS_DIM}, A={N_ACTIONS}")
+    head = "linear output layer" if hidden is None else f"output MLP with {hidden} hidden units"
+    print(f"PRDCritic vs naive [T, M, M, M, d] critic; T={T}, d=128, obs={OBS_DIM}, A={N_ACTIONS}, "
+          f"{head}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; fwd+bwd, best of {args.repeats}")
     header = (
         f"{'M':>4} | {'max |ΔV|':>9} | {'PRD ms':>9} | {'naive ms':>9} | {'speed-up':>8} | "
@@ -150,14 +170,14 @@ def main():
     print(header)
     print("-" * len(header))
     for M in [*args.agents, *args.prd_only_agents]:
-        prd = measure("prd", M, args.repeats)
+        prd = measure("prd", M, args.repeats, hidden)
         naive = None
         if M in args.agents:
             if naive_bytes(M) < 0.8 * available_bytes():
-                naive = measure("naive", M, args.repeats)
+                naive = measure("naive", M, args.repeats, hidden)
             else:
                 print(f"  (naive at M={M} skipped: needs ~{naive_bytes(M) / 2**30:.0f} GiB)")
-        diff = f"{check_agreement(M):9.1e}" if M in args.agents and M <= 30 else f"{'—':>9}"
+        diff = f"{check_agreement(M, hidden):9.1e}" if M in args.agents and M <= 30 else f"{'—':>9}"
         naive_ms = f"{naive['time_s'] * 1e3:9.1f}" if naive else f"{'—':>9}"
         naive_mib = f"{naive['peak_mib']:9.0f}" if naive else f"{'—':>9}"
         speed = f"{naive['time_s'] / prd['time_s']:7.1f}×" if naive else f"{'—':>8}"
