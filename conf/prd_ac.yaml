@@ -18,7 +18,7 @@ task:                     # embedded default: 4 paired agents, short episodes
 collector:
   num_envs: 32            # vectorised VMAS envs = episodes per iteration
   num_workers: 1          # > 1 switches to MultiSyncCollector (one process per worker)
-  iterations: 120         # one update per collected batch
+  iterations: 300         # one update per collected batch
 
 model:
   actor_cells: [128, 128]
