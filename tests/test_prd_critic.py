@@ -130,3 +130,33 @@ def test_chunked_pair_head_matches_one_shot_values_and_gradients():
     torch.testing.assert_close(results[0][0], results[1][0])
     for g0, g1 in zip(results[0][1], results[1][1]):
         torch.testing.assert_close(g0, g1)
+
+
+def test_fused_pair_head_gradients_match_autograd():
+    from torchrl_prd.modules.prd_critic import _LeakyPairHead, _pair_head
+
+    torch.manual_seed(4)
+    R, H = 3, 5
+    inputs = [
+        torch.randn(R, M, H, dtype=torch.double, requires_grad=True),
+        torch.randn(R, M, H, dtype=torch.double, requires_grad=True),
+        torch.rand(R, M, M, dtype=torch.double, requires_grad=True),
+        torch.randn(1, H, dtype=torch.double, requires_grad=True),
+        torch.randn(1, dtype=torch.double, requires_grad=True),
+    ]
+    for slope in (0.01, 0.0):
+        assert torch.autograd.gradcheck(lambda *x: _LeakyPairHead.apply(*x, slope), inputs)
+        reference = _pair_head(*inputs[:3], torch.nn.LeakyReLU(slope), *inputs[3:])
+        torch.testing.assert_close(_LeakyPairHead.apply(*inputs, slope), reference)
+
+
+def test_other_activations_take_the_checkpointed_path():
+    torch.manual_seed(5)
+    td = critic_input((2, 3))
+    critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=16, activation_class=torch.nn.Tanh)
+    value = critic(td.clone())["agents", "pairwise_value"]
+    a = td["agents"]
+    expected = naive_values(critic.module, a["observation"], a["action"], a["probs"])
+    torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-5)
+    value.sum().backward()
+    assert all(p.grad is not None for p in critic.parameters())

@@ -108,12 +108,15 @@ class PRDCriticNet(nn.Module):
             per_agent.reshape(-1, M, H).split(rows),
             weight.reshape(-1, M, M).split(rows),
         )
-        # weights are passed explicitly: a recomputation must not depend on module state
-        args = (activation, last.weight, last.bias)
-        if torch.is_grad_enabled():
+        if isinstance(activation, (nn.LeakyReLU, nn.ReLU)):
+            slope = getattr(activation, "negative_slope", 0.0)
+            out = [_LeakyPairHead.apply(*chunk, last.weight, last.bias, slope) for chunk in chunks]
+        elif torch.is_grad_enabled():
+            # weights are passed explicitly: a recomputation must not depend on module state
+            args = (activation, last.weight, last.bias)
             out = [checkpoint(_pair_head, *chunk, *args, use_reentrant=False) for chunk in chunks]
         else:
-            out = [_pair_head(*chunk, *args) for chunk in chunks]
+            out = [_pair_head(*chunk, activation, last.weight, last.bias) for chunk in chunks]
         return torch.cat(out).reshape(*batch_shape, M, M, 1)
 
     def forward(
@@ -158,6 +161,44 @@ class PRDCriticNet(nn.Module):
 def _pair_head(per_column, per_agent, weight, activation, last_weight, last_bias):
     hidden = torch.addcmul(per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2))
     return nn.functional.linear(activation(hidden), last_weight, last_bias)
+
+
+class _LeakyPairHead(torch.autograd.Function):
+    """:func:`_pair_head` for (leaky) ReLU with a hand-written backward.
+
+    It saves only the ``[R, M, H]`` inputs and rebuilds the ``[R, M, M, H]`` hidden layer in
+    backward, whose reductions over i, j and H run as batched matrix products instead of
+    autograd's broadcast-multiply temporaries.
+    """
+
+    @staticmethod
+    def forward(ctx, per_column, per_agent, weight, last_weight, last_bias, slope):
+        hidden = torch.addcmul(
+            per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2)
+        )
+        ctx.save_for_backward(per_column, per_agent, weight, last_weight)
+        ctx.slope = slope
+        return nn.functional.linear(nn.functional.leaky_relu_(hidden, slope), last_weight, last_bias)
+
+    @staticmethod
+    def backward(ctx, grad_value):
+        per_column, per_agent, weight, last_weight = ctx.saved_tensors
+        hidden = torch.addcmul(
+            per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2)
+        )
+        activated = nn.functional.leaky_relu_(hidden, ctx.slope)  # [R, M, M, H]
+        H = activated.shape[-1]
+        grad_last_weight = grad_value.reshape(1, -1) @ activated.reshape(-1, H)  # [1, H]
+        grad_last_bias = grad_value.sum().reshape(1)
+        # d act / d hidden from the activation's sign (valid for slope >= 0)
+        grad_hidden = torch.ops.aten.leaky_relu_backward(
+            grad_value * last_weight.reshape(H), activated, ctx.slope, True
+        )
+        del activated, hidden
+        grad_column = grad_hidden.sum(-3)  # Σ_i
+        grad_agent = torch.einsum("rij,rijh->rih", weight, grad_hidden)  # Σ_j w_ij g_ij
+        grad_weight = torch.einsum("rijh,rih->rij", grad_hidden, per_agent)  # Σ_h
+        return grad_column, grad_agent, grad_weight, grad_last_weight, grad_last_bias, None
 
 
 class PRDCritic(TensorDictModule):
