@@ -41,26 +41,20 @@ __all__ = [
 class GradientVarianceResult:
     """Spread of ``E`` independent policy-gradient estimates ``g_1 … g_E`` of one mode.
 
-    Attributes
-    ----------
-    mode : str
-        The :class:`~torchrl_prd.PRDLoss` credit mode the estimates were computed with.
-    num_estimates : int
-        ``E``, the number of independent estimates (episodes).
-    trace_covariance : float
-        ``tr Cov(g) = Σ_p Var(g_p)``: the per-parameter variances across estimates (unbiased,
-        ``E - 1`` denominator) summed over every actor parameter. The headline statistic.
-    mean_squared_norm : float
-        ``(1/E) Σ_e ||g_e||²``, the second moment.
-    mean_gradient_norm : float
-        ``||(1/E) Σ_e g_e||``, the norm of the averaged gradient (the signal).
-    relevance_threshold : float
-        The ε the ``"prd"`` gate used (reported for every mode).
-    relevant_set_size : float
-        Mean number of reward streams credited to an agent, ``Σ_j g_ij``, over the episodes'
-        steps (``M`` for Shared-AC, 1 for Greedy-AC).
-    gradients : torch.Tensor, optional
-        The flattened estimates ``[E, P]`` when requested, else ``None``.
+    Attributes:
+        mode (str): The :class:`~torchrl_prd.PRDLoss` credit mode the estimates were computed with.
+        num_estimates (int): ``E``, the number of independent estimates (episodes).
+        trace_covariance (float): ``tr Cov(g) = Σ_p Var(g_p)``: the per-parameter variances across
+            estimates (unbiased, ``E - 1`` denominator) summed over every actor parameter. The
+            headline statistic.
+        mean_squared_norm (float): ``(1/E) Σ_e ||g_e||²``, the second moment.
+        mean_gradient_norm (float): ``||(1/E) Σ_e g_e||``, the norm of the averaged gradient (the
+            signal).
+        relevance_threshold (float): The ε the ``"prd"`` gate used (reported for every mode).
+        relevant_set_size (float): Mean number of reward streams credited to an agent, ``Σ_j g_ij``,
+            over the episodes' steps (``M`` for Shared-AC, 1 for Greedy-AC).
+        gradients (torch.Tensor, optional): The flattened estimates ``[E, P]`` when requested, else
+            ``None``.
     """
 
     mode: str
@@ -82,16 +76,11 @@ class GradientVarianceResult:
 class CheckpointGradientVariance:
     """The measurement of :func:`checkpoint_gradient_variance` at one checkpoint.
 
-    Attributes
-    ----------
-    iteration : int
-        Training iteration of the checkpoint.
-    episodes : int
-        Training episodes seen when the checkpoint was written.
-    path : Path
-        The checkpoint file.
-    results : dict[str, GradientVarianceResult]
-        Per mode.
+    Attributes:
+        iteration (int): Training iteration of the checkpoint.
+        episodes (int): Training episodes seen when the checkpoint was written.
+        path (Path): The checkpoint file.
+        results (dict[str, GradientVarianceResult]): Per mode.
     """
 
     iteration: int
@@ -118,19 +107,15 @@ def per_episode_policy_gradients(loss: PRDLoss, data: TensorDictBase) -> torch.T
     objective reduced as the loss reduces it: with ``"mean"``, over the episode's steps and
     agents); the ``loss_entropy`` and ``loss_critic`` terms are not part of it.
 
-    Parameters
-    ----------
-    loss : PRDLoss
-        Its current mode and ε set the credit gate.
-    data : TensorDictBase
-        ``[E, T]`` rollouts, one episode per row. Rows are cut after their first ``done`` so
-        that an auto-reset's second episode never enters an estimate. If ``data`` holds no
-        pairwise advantage, it is computed (with the loss's current critic) first.
+    Args:
+        loss (PRDLoss): Its current mode and ε set the credit gate.
+        data (TensorDictBase): ``[E, T]`` rollouts, one episode per row. Rows are cut after their
+            first ``done`` so that an auto-reset's second episode never enters an estimate. If
+            ``data`` holds no pairwise advantage, it is computed (with the loss's current critic)
+            first.
 
-    Returns
-    -------
-    torch.Tensor
-        ``[E, P]``, ``P`` the number of actor parameters.
+    Returns:
+        torch.Tensor: ``[E, P]``, ``P`` the number of actor parameters.
     """
     if data.batch_dims != 2:
         raise ValueError(f"data must be [E, T] (episodes x time), got {tuple(data.shape)}")
@@ -188,31 +173,25 @@ def policy_gradient_variance(
     (computed once on ``data``); only the gate ``g_ij`` of ``A_i = Σ_j g_ij Â_ij`` differs,
     so any difference in variance is due to the credit assignment (paper, Sec. V-B).
 
-    Parameters
-    ----------
-    loss : PRDLoss
-        Holds the actor and critic. Its ``mode`` and ``relevance_threshold`` are changed
-        during the call and restored afterwards, also on error.
-    data : TensorDictBase
-        ``[E, T]``: ``E ≥ 2`` independent episodes, one per row (e.g. from
-        :func:`collect_episodes`).
-    modes : sequence of str
-        Modes of :data:`~torchrl_prd.objectives.PRD_MODES` to measure.
-    relevance_threshold : float, optional
-        ε of the ``"prd"`` gate; defaults to the loss's current value.
-    return_gradients : bool
-        Keep the ``[E, P]`` estimates in each result.
+    Args:
+        loss (PRDLoss): Holds the actor and critic. Its ``mode`` and ``relevance_threshold`` are
+            changed during the call and restored afterwards, also on error.
+        data (TensorDictBase): ``[E, T]``: ``E ≥ 2`` independent episodes, one per row (e.g. from
+            :func:`collect_episodes`).
+        modes (sequence of str): Modes of :data:`~torchrl_prd.objectives.PRD_MODES` to measure.
+        relevance_threshold (float, optional): ε of the ``"prd"`` gate; defaults to the loss's
+            current value.
 
-    Returns
-    -------
-    dict[str, GradientVarianceResult]
-        Keyed by mode, in the order of ``modes``.
+    Keyword Args:
+        return_gradients (bool): Keep the ``[E, P]`` estimates in each result.
 
-    Examples
-    --------
-    >>> data = collect_episodes(env, actor, max_steps=25, seed=0)  # doctest: +SKIP
-    >>> res = policy_gradient_variance(loss, data, relevance_threshold=0.01)  # doctest: +SKIP
-    >>> res["shared"].trace_covariance / res["prd"].trace_covariance  # doctest: +SKIP
+    Returns:
+        dict[str, GradientVarianceResult]: Keyed by mode, in the order of ``modes``.
+
+    Examples:
+        >>> data = collect_episodes(env, actor, max_steps=25, seed=0)  # doctest: +SKIP
+        >>> res = policy_gradient_variance(loss, data, relevance_threshold=0.01)  # doctest: +SKIP
+        >>> res["shared"].trace_covariance / res["prd"].trace_covariance  # doctest: +SKIP
     """
     unknown = [m for m in modes if m not in PRD_MODES]
     if unknown or not modes:
@@ -261,24 +240,20 @@ def collect_episodes(
 ) -> TensorDictBase:
     """One stochastic rollout of ``max_steps`` steps in each of ``env``'s vectorised envs.
 
-    Parameters
-    ----------
-    env : EnvBase
-        A batched task env (e.g. ``make_task_env(cfg, num_envs=E, seed=...)``); its batch
-        size is the number of episodes ``E``.
-    policy : callable
-        The actor; actions are *sampled* (``ExplorationType.RANDOM``), as in training.
-    max_steps : int
-        Rollout length; for the paper's time-limited tasks use the episode length so that
-        every row is exactly one episode.
-    seed : int, optional
-        Seeds the env and torch's RNG for the rollout (same seed, same episodes); the
-        caller's torch RNG state is left untouched.
+    Args:
+        env (EnvBase): A batched task env (e.g. ``make_task_env(cfg, num_envs=E, seed=...)``); its
+            batch size is the number of episodes ``E``.
+        policy (callable): The actor; actions are *sampled* (``ExplorationType.RANDOM``), as in
+            training.
+        max_steps (int): Rollout length; for the paper's time-limited tasks use the episode length
+            so that every row is exactly one episode.
 
-    Returns
-    -------
-    TensorDictBase
-        ``[E, max_steps]`` rollout.
+    Keyword Args:
+        seed (int, optional): Seeds the env and torch's RNG for the rollout (same seed, same
+            episodes); the caller's torch RNG state is left untouched.
+
+    Returns:
+        TensorDictBase: ``[E, max_steps]`` rollout.
     """
     if env.batch_dims != 1:
         raise ValueError(f"env must have one batch dim [E], got {tuple(env.batch_size)}")
@@ -333,29 +308,22 @@ def checkpoint_gradient_variance(
     training builders), ``episodes`` independent episodes are collected with that
     checkpoint's actor, and :func:`policy_gradient_variance` is measured on them.
 
-    Parameters
-    ----------
-    run_dir : str or Path
-        A run of ``examples/prd_ac.py`` with a PRD-family loss (the paper: Shared-AC on
-        paired agents).
-    episodes : int
-        Independent estimates per checkpoint (paper: 100).
-    relevance_threshold : float, optional
-        ε of the ``"prd"`` gate (paper's final value 0.01); ``None`` keeps each checkpoint's
-        own (scheduled) ε.
-    modes : sequence of str
-        Modes to compare.
-    seed : int
-        Seeds the episodes; every checkpoint gets the same seed (same initial states), so
-        the curves differ only through the parameters.
-    checkpoints : sequence of paths, optional
-        Defaults to :func:`run_checkpoints`.
-    verbose : bool
-        Print one line per checkpoint.
+    Args:
+        run_dir (str or Path): A run of ``examples/prd_ac.py`` with a PRD-family loss (the paper:
+            Shared-AC on paired agents).
 
-    Returns
-    -------
-    list[CheckpointGradientVariance]
+    Keyword Args:
+        episodes (int): Independent estimates per checkpoint (paper: 100).
+        relevance_threshold (float, optional): ε of the ``"prd"`` gate (paper's final value 0.01);
+            ``None`` keeps each checkpoint's own (scheduled) ε.
+        modes (sequence of str): Modes to compare.
+        seed (int): Seeds the episodes; every checkpoint gets the same seed (same initial states),
+            so the curves differ only through the parameters.
+        checkpoints (sequence of paths, optional): Defaults to :func:`run_checkpoints`.
+        verbose (bool): Print one line per checkpoint.
+
+    Returns:
+        list[CheckpointGradientVariance]
     """
     # imported here: training pulls in collectors and loggers the core analysis does not need
     from torchrl_prd.training import load_checkpoint, make_actor, make_loss, make_task_env

@@ -21,20 +21,20 @@ Progress is ``d(t-1) - d(t)`` with ``d(t-1)`` read from the state the step start
 the first step after a reset is measured from the spawn (the research code paid 0 there)
 and hand-placed states (:meth:`PointMassScenario.set_state`) need no bookkeeping.
 
-Subclass contract
------------------
-``configure(**kwargs) -> int``
-    validate the task's keyword arguments (keyword-only, with defaults), store derived
-    constants and return ``M``. Unknown keywords are rejected before it runs.
-``sample_layout(n) -> dict``
-    fresh spawn for ``n`` environments, sampled on the CPU from torch's global generator
-    (which VMAS seeds): ``"pos"`` ``[n, M, 2]``, ``"goal"`` ``[n, M, 2]`` and any extra
-    per-environment tensors, stored under the attribute of the same name.
-``compute_reward(progress) -> Tensor [B, M]``
-    from the cached state (``self.pos``, ``self.vel``, ``self.dist`` ...) and the one-step
-    decrease in goal distance ``progress`` ``[B, M]``.
-``influence_graph() -> BoolTensor [M, M]``
-    ``[i, j]`` is True iff agent ``i``'s actions can change agent ``j``'s reward.
+Subclass contract:
+    ``configure(**kwargs) -> int``: validate the task's keyword arguments (keyword-only, with
+        defaults), store derived constants and return ``M``. Unknown keywords are rejected before it
+        runs.
+    ``sample_layout(n) -> dict``: fresh spawn for ``n`` environments, sampled on the CPU from
+        torch's global generator (which VMAS seeds): ``"pos"`` ``[n, M, 2]``, ``"goal"``
+        ``[n, M, 2]`` and any extra per-environment tensors, stored under the attribute of the same
+        name.
+    ``compute_reward(progress) -> Tensor [B, M]``: from the cached state (``self.pos``,
+        ``self.vel``, ``self.dist`` ...) and the one-step decrease in goal distance ``progress``
+        ``[B, M]``.
+    ``influence_graph() -> BoolTensor [M, M]``: ``[i, j]`` is True iff agent ``i``'s actions can
+        change agent ``j``'s reward.
+
 Optional: ``observation_features()`` (extra ``[B, M, k]`` blocks appended to
 ``[pos, vel, goal]``; like the goal they may change only at resets and in
 :meth:`PointMassScenario.set_state`), ``compute_info()`` and ``update_state_cache()``.
@@ -138,16 +138,11 @@ class PointMassWorld(World):
 class PointMassScenario(BaseScenario):
     """Base VMAS scenario of the PRD tasks (see the module docstring for the contract).
 
-    Attributes
-    ----------
-    n_agents : int
-        ``M``.
-    goal : torch.Tensor
-        ``[B, M, 2]`` goal of each agent.
-    pos, vel : torch.Tensor
-        ``[B, M, 2]`` cached state after the last reset or step.
-    dist : torch.Tensor
-        ``[B, M]`` distance of each agent to its goal.
+    Attributes:
+        n_agents (int): ``M``.
+        goal (torch.Tensor): ``[B, M, 2]`` goal of each agent.
+        pos, vel (torch.Tensor): ``[B, M, 2]`` cached state after the last reset or step.
+        dist (torch.Tensor): ``[B, M]`` distance of each agent to its goal.
     """
 
     #: Registry name of the task.
@@ -311,14 +306,11 @@ class PointMassScenario(BaseScenario):
     ) -> None:
         """Place every agent by hand in all environments (tests, scripted starts).
 
-        Parameters
-        ----------
-        pos : torch.Tensor
-            ``[M, 2]`` or ``[B, M, 2]`` positions.
-        vel : torch.Tensor, optional
-            Same shape as ``pos``; zero when omitted.
-        goal : torch.Tensor, optional
-            ``[M, 2]`` or ``[B, M, 2]``; the current goals are kept when omitted.
+        Args:
+            pos (torch.Tensor): ``[M, 2]`` or ``[B, M, 2]`` positions.
+            vel (torch.Tensor, optional): Same shape as ``pos``; zero when omitted.
+            goal (torch.Tensor, optional): ``[M, 2]`` or ``[B, M, 2]``; the current goals are kept
+                when omitted.
         """
         shape = (self._batch_dim, self.n_agents, 2)
         pos = torch.as_tensor(pos, dtype=torch.float32, device=self._device).expand(shape)

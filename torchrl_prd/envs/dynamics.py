@@ -81,11 +81,9 @@ class FiveWayDynamics(Dynamics):
 def action_forces(u: torch.Tensor) -> torch.Tensor:
     """Forces ``[*B, 2]`` from VMAS's processed discrete actions ``u`` ``[*B]``.
 
-    Parameters
-    ----------
-    u : torch.Tensor
-        The scalar VMAS wrote into ``agent.action.u`` for the five-level action,
-        one of ``{-1, -0.5, 0, 0.5, 1}``.
+    Args:
+        u (torch.Tensor): The scalar VMAS wrote into ``agent.action.u`` for the five-level action,
+            one of ``{-1, -0.5, 0, 0.5, 1}``.
     """
     level = (u * 2 + 2).round().long().clamp_(0, N_ACTIONS - 1)
     return _table(_LEVEL_DIRECTIONS, u.device)[level]
@@ -99,12 +97,9 @@ def discrete_forces(action: torch.Tensor) -> torch.Tensor:
 def contact_forces(pos: torch.Tensor, min_dist: float) -> torch.Tensor:
     """MPE contact forces ``[*B, M, 2]`` on each of ``M`` discs at ``pos`` ``[*B, M, 2]``.
 
-    Parameters
-    ----------
-    pos : torch.Tensor
-        Disc centres.
-    min_dist : float
-        Sum of two radii: the distance below which discs interpenetrate.
+    Args:
+        pos (torch.Tensor): Disc centres.
+        min_dist (float): Sum of two radii: the distance below which discs interpenetrate.
     """
     x, y = pos[..., 0], pos[..., 1]
     dist = torch.hypot(x.unsqueeze(-1) - x.unsqueeze(-2), y.unsqueeze(-1) - y.unsqueeze(-2))

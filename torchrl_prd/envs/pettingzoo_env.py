@@ -25,14 +25,12 @@ __all__ = ["PRDParallelEnv", "make_pettingzoo_env"]
 class PRDParallelEnv(ParallelEnv):
     """A PRD task as a PettingZoo parallel environment.
 
-    Parameters
-    ----------
-    task : str
-        A key of :data:`~torchrl_prd.envs.TASKS`.
-    max_steps : int
-        Steps after which every agent is truncated.
-    **task_kwargs
-        Task arguments (``n_agents``, ``n_teams`` ...).
+    Args:
+        task (str): A key of :data:`~torchrl_prd.envs.TASKS`.
+
+    Keyword Args:
+        max_steps (int): Steps after which every agent is truncated.
+        **task_kwargs: Task arguments (``n_agents``, ``n_teams`` ...).
     """
 
     metadata = {"name": "torchrl_prd", "render_modes": [], "is_parallelizable": True}
@@ -121,11 +119,10 @@ class PRDParallelEnv(ParallelEnv):
 def make_pettingzoo_env(task: str, *, max_steps: int = 50, **task_kwargs) -> PRDParallelEnv:
     """A PettingZoo ``ParallelEnv`` of ``task`` (see :class:`PRDParallelEnv`).
 
-    Examples
-    --------
-    >>> from torchrl.envs.libs.pettingzoo import PettingZooWrapper
-    >>> env = PettingZooWrapper(make_pettingzoo_env("factory"), seed=0)
-    >>> env.rollout(10)["next", "agent", "reward"].shape
-    torch.Size([10, 9, 1])
+    Examples:
+        >>> from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+        >>> env = PettingZooWrapper(make_pettingzoo_env("factory"), seed=0)
+        >>> env.rollout(10)["next", "agent", "reward"].shape
+        torch.Size([10, 9, 1])
     """
     return PRDParallelEnv(task, max_steps=max_steps, **task_kwargs)

@@ -60,37 +60,30 @@ def make_env(
 ) -> TransformedEnv:
     """A batched TorchRL environment of one of the :data:`TASKS`.
 
-    Parameters
-    ----------
-    task : str
-        A key of :data:`TASKS`.
-    num_envs : int
-        Number of vectorised environments (the batch size ``[num_envs]``).
-    device : str or torch.device
-        Where VMAS simulates and tensors live.
-    seed : int, optional
-        Seeds VMAS (torch's CPU generator): the same seed gives the same spawns.
-    max_steps : int
-        Episode length; reached, it is reported as ``truncated``.
-    **task_kwargs
-        Task arguments such as ``n_agents`` or ``n_teams``; unknown ones raise
-        ``TypeError``, invalid values ``ValueError``.
+    Args:
+        task (str): A key of :data:`TASKS`.
 
-    Returns
-    -------
-    TransformedEnv
-        Group ``"agents"``: ``("agents", "observation")`` ``[num_envs, M, obs_dim]``
-        float32, ``("agents", "action")`` ``[num_envs, M]`` int64 in ``range(5)``,
-        ``("next", "agents", "reward")`` ``[num_envs, M, 1]``, the infos of
-        :func:`task_info_keys` under ``("agents", "info", name)`` ``[num_envs, M, 1]``,
-        ``("agents", "episode_reward")`` and root ``done`` / ``terminated`` /
-        ``truncated`` ``[num_envs, 1]``. :func:`influence_graph` accepts it.
+    Keyword Args:
+        num_envs (int): Number of vectorised environments (the batch size ``[num_envs]``).
+        device (str or torch.device): Where VMAS simulates and tensors live.
+        seed (int, optional): Seeds VMAS (torch's CPU generator): the same seed gives the same
+            spawns.
+        max_steps (int): Episode length; reached, it is reported as ``truncated``.
+        **task_kwargs: Task arguments such as ``n_agents`` or ``n_teams``; unknown ones raise
+            ``TypeError``, invalid values ``ValueError``.
 
-    Examples
-    --------
-    >>> env = make_env("collision_v1", num_envs=4, seed=0)
-    >>> env.rollout(50)["next", "agents", "reward"].shape
-    torch.Size([4, 50, 8, 1])
+    Returns:
+        TransformedEnv: Group ``"agents"``: ``("agents", "observation")`` ``[num_envs, M, obs_dim]``
+            float32, ``("agents", "action")`` ``[num_envs, M]`` int64 in ``range(5)``,
+            ``("next", "agents", "reward")`` ``[num_envs, M, 1]``, the infos of
+            :func:`task_info_keys` under ``("agents", "info", name)`` ``[num_envs, M, 1]``,
+            ``("agents", "episode_reward")`` and root ``done`` / ``terminated`` / ``truncated``
+            ``[num_envs, 1]``. :func:`influence_graph` accepts it.
+
+    Examples:
+        >>> env = make_env("collision_v1", num_envs=4, seed=0)
+        >>> env.rollout(50)["next", "agents", "reward"].shape
+        torch.Size([4, 50, 8, 1])
     """
     scenario_cls = get_task(task)
     check_int("make_env", "num_envs", num_envs)
