@@ -71,7 +71,7 @@ def make_data(batch, M, A, *, individual, seed=0, group="agents"):
     ``T - 1`` is neither (the batch's edge). Needs ``T >= 6``.
     """
     g = torch.Generator().manual_seed(seed)
-    B, T = tuple(batch[:-1]), batch[-1]
+    B = tuple(batch[:-1])
     q_shape = (M, M, A) if individual else (M, A)
 
     def rand(*shape):
