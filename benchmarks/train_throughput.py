@@ -2,7 +2,7 @@
 
 Each row composes the Hydra config of ``examples/prd_ac.py`` (``+task=<task>``,
 ``task.n_agents``, ``collector.num_envs``, ``algorithm``) and runs what one iteration of the
-script runs: the collector's batch of whole episodes, one :func:`~torchrl_prd.training.optimise`
+script runs: the collector's batch of whole episodes, one :func:`~torchrl_prd.training.update`
 step, the ε schedule, the policy-weight sync, and the per-iteration metrics (episode rewards
 and, for PRD, the relevant-set precision/recall, which costs one more critic pass). The rate
 is frames / wall time over ``--iterations`` iterations after one warm-up iteration; the
@@ -44,8 +44,8 @@ from torchrl_prd.training import (
     make_target_updater,
     make_task_env,
     make_threshold_schedule,
-    optimise,
     relevance_metrics,
+    update,
     validate_config,
 )
 
@@ -111,12 +111,9 @@ def measure(cfg: DictConfig, *, profile: bool) -> dict[str, float]:
         start = time.perf_counter()
         data = next(batches)
         collected = time.perf_counter()
-        optimise(loss, data, actor_optim, critic_optim,
-                 max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs)
-        if target_updater is not None:
-            target_updater.step()
-        if threshold is not None:
-            threshold.step(int(data["next", "done"].sum()))
+        update(loss, data, actor_optim, critic_optim,
+               max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
+               target_updater=target_updater, threshold=threshold)
         collector.update_policy_weights_()
         updated = time.perf_counter()
         episode_metrics(data, info_keys, prefix="train")

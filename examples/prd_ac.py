@@ -35,11 +35,11 @@ from torchrl_prd.training import (
     make_task_env,
     make_threshold_schedule,
     NonFiniteLossError,
-    optimise,
     relevance_metrics,
     save_checkpoint,
     set_rng_state,
     start_batch,
+    update,
     validate_config,
 )
 
@@ -120,19 +120,16 @@ def train(cfg: DictConfig) -> dict[str, float]:  # noqa: C901 - reads top to bot
 
         # Update: one gradient step for the actor and the critic on the fresh episodes
         try:
-            terms = optimise(
+            terms = update(
                 loss, data, actor_optim, critic_optim,
                 max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
+                target_updater=target_updater, threshold=threshold,
             )
         except NonFiniteLossError as err:
             path = checkpoint(f"nan_iteration{iteration}.pt")
             raise NonFiniteLossError(
                 err.term, f"{err.term} is not finite at iteration {iteration}; saved {path}"
             ) from err
-        if target_updater is not None:
-            target_updater.step()
-        if threshold is not None:
-            threshold.step(int(data["next", "done"].sum()))
         collector.update_policy_weights_()
 
         # Logging

@@ -23,7 +23,7 @@ from torchrl_prd.training.metrics import (
     flat_hparams,
     relevance_metrics,
 )
-from torchrl_prd.training.update import make_optimizers, NonFiniteLossError, optimise
+from torchrl_prd.training.update import make_optimizers, NonFiniteLossError, optimise, update
 
 __all__ = [
     "ConfigError",
@@ -47,5 +47,6 @@ __all__ = [
     "save_checkpoint",
     "set_rng_state",
     "start_batch",
+    "update",
     "validate_config",
 ]

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
-__all__ = ["NonFiniteLossError", "make_optimizers", "optimise"]
+__all__ = ["NonFiniteLossError", "make_optimizers", "optimise", "update"]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -55,3 +55,29 @@ def optimise(
             optim.step()
         first = terms.detach() if first is None else first
     return first
+
+
+def update(
+    loss: LossModule,
+    data: TensorDictBase,
+    actor_optim: torch.optim.Optimizer,
+    critic_optim: torch.optim.Optimizer,
+    *,
+    max_grad_norm: float,
+    epochs: int = 1,
+    target_updater=None,
+    threshold=None,
+) -> TensorDictBase:
+    """The training update for one collected batch: :func:`optimise`, then the followers.
+
+    A target network (COMA) moves after the step and the ε schedule advances by the number
+    of episodes that ended in ``data`` (the paper schedules ε over episodes).
+    """
+    terms = optimise(
+        loss, data, actor_optim, critic_optim, max_grad_norm=max_grad_norm, epochs=epochs
+    )
+    if target_updater is not None:
+        target_updater.step()
+    if threshold is not None:
+        threshold.step(int(data["next", "done"].sum()))
+    return terms
