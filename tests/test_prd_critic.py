@@ -27,7 +27,7 @@ def critic_input(batch, seed=0, group="agents"):
 def naive_values(net, obs, action, probs):
     """The research code's form: one attention output per i with a_i replaced by π_i."""
     e = net.state_embed(obs)
-    w = net.attention(e)
+    w, w_null = net._attention(e)
     onehot = torch.nn.functional.one_hot(action, A).float()
     out = torch.empty(*obs.shape[:-2], M, M, 1)
     for i in range(M):
@@ -36,8 +36,20 @@ def naive_values(net, obs, action, probs):
         u = net.attention_values(net.value_state(e), acts)  # [*, M(k), d]
         for j in range(M):
             h = (w[..., :, j, None] * u).sum(-2)
+            if w_null is not None:
+                h = h + w_null[..., 0, j, None] * net.null_value
             out[..., i, j, :] = net.head(h)
     return out
+
+
+def null_critic(**kwargs):
+    """A critic with a null slot whose parameters are not at their (zero) initialisation."""
+    critic = PRDCritic(M, OBS, A, null_attention=True, **kwargs)
+    with torch.no_grad():
+        for name in ("null_key", "null_value"):
+            getattr(critic.module, name).normal_()
+        critic.module.null_logit.fill_(0.5)
+    return critic
 
 
 def test_is_a_tensordict_module_with_paper_keys():
@@ -59,10 +71,14 @@ def test_shapes_and_columns_sum_to_one(batch):
     assert not torch.allclose(weight.sum(-1), torch.ones(*batch, M))  # rows do not
 
 
+@pytest.mark.parametrize("null_attention", [False, True])
 @pytest.mark.parametrize("hidden_dim", [128, None])
-def test_value_row_i_independent_of_action_i(hidden_dim):
+def test_value_row_i_independent_of_action_i(hidden_dim, null_attention):
     torch.manual_seed(0)
-    critic = PRDCritic(M, OBS, A, hidden_dim=hidden_dim)
+    if null_attention:
+        critic = null_critic(hidden_dim=hidden_dim)
+    else:
+        critic = PRDCritic(M, OBS, A, hidden_dim=hidden_dim)
     td = critic_input((3, 5))
     base = critic(td.clone())["agents", "pairwise_value"]
     for i in range(M):
@@ -75,10 +91,14 @@ def test_value_row_i_independent_of_action_i(hidden_dim):
         assert (value[..., others, :, :] - base[..., others, :, :]).abs().max() > 1e-6
 
 
+@pytest.mark.parametrize("null_attention", [False, True])
 @pytest.mark.parametrize("hidden_dim", [16, None])
-def test_matches_naive_materialised_formulation(hidden_dim):
+def test_matches_naive_materialised_formulation(hidden_dim, null_attention):
     torch.manual_seed(1)
-    critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=hidden_dim)
+    if null_attention:
+        critic = null_critic(embed_dim=16, hidden_dim=hidden_dim)
+    else:
+        critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=hidden_dim)
     td = critic_input((2, 3))
     out = critic(td.clone())["agents", "pairwise_value"]
     a = td["agents"]
@@ -160,3 +180,29 @@ def test_other_activations_take_the_checkpointed_path():
     torch.testing.assert_close(value, expected, rtol=1e-5, atol=1e-5)
     value.sum().backward()
     assert all(p.grad is not None for p in critic.parameters())
+
+
+def test_null_slot_takes_mass_off_the_agents_and_keeps_the_layout():
+    critic = null_critic()
+    td = critic(critic_input((6,)))
+    weight = td["agents", "attention_weight"]
+    assert weight.shape == (6, M, M) and td["agents", "pairwise_value"].shape == (6, M, M, 1)
+    column_mass = weight.sum(-2)
+    assert (column_mass < 1).all() and (column_mass > 0).all()
+    # the null slot's share is exactly what the agents' columns miss
+    _, null_weight = critic.module._attention(critic.module.state_embed(td["agents", "observation"]))
+    torch.testing.assert_close(column_mass + null_weight.squeeze(-2), torch.ones(6, M))
+    # the logit offset moves mass between the null and the agents, never among agents
+    with torch.no_grad():
+        critic.module.null_logit.fill_(-30.0)
+    weight = critic(td.clone())["agents", "attention_weight"]
+    torch.testing.assert_close(weight.sum(-2), torch.ones(6, M))
+
+
+def test_null_slot_parameters_get_gradients():
+    critic = null_critic()
+    value = critic(critic_input((3, 2)))["agents", "pairwise_value"]
+    value.square().sum().backward()
+    for name in ("null_key", "null_value", "null_logit"):
+        grad = getattr(critic.module, name).grad
+        assert grad is not None and grad.abs().sum() > 0, name

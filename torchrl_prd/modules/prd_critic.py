@@ -59,6 +59,7 @@ class PRDCriticNet(nn.Module):
         hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
+        null_attention: bool = False,
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -78,6 +79,14 @@ class PRDCriticNet(nn.Module):
         self.value_state = nn.Linear(embed_dim, embed_dim)
         self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
         self.value_activation = activation_class()
+        if null_attention:
+            # a slot in every column's softmax that is no agent: a learned key, value and
+            # offset; its weight is the part of stream j that no agent's state explains
+            self.null_key = nn.Parameter(torch.zeros(embed_dim))
+            self.null_value = nn.Parameter(torch.zeros(embed_dim))
+            self.null_logit = nn.Parameter(torch.zeros(()))
+        else:
+            self.null_key = self.null_value = self.null_logit = None
         if hidden_dim is None:
             self.head = nn.Linear(embed_dim, 1)
         else:
@@ -87,8 +96,18 @@ class PRDCriticNet(nn.Module):
 
     def attention(self, embedding: torch.Tensor) -> torch.Tensor:
         """``W[..., k, j] = w_kj``: softmax over k (dim -2) of ``q_j · κ_k / sqrt(d)``."""
-        scores = self.key(embedding) @ self.query(embedding).transpose(-1, -2)
-        return torch.softmax(scores / math.sqrt(self.embed_dim), dim=-2)
+        return self._attention(embedding)[0]
+
+    def _attention(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Agents' weights ``[*B, M(k), M(j)]`` and the null slot's ``[*B, 1, M(j)]`` (or None)."""
+        scale = 1.0 / math.sqrt(self.embed_dim)
+        query = self.query(embedding) * scale
+        scores = self.key(embedding) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
+        if self.null_key is None:
+            return torch.softmax(scores, dim=-2), None
+        null_scores = (query @ self.null_key).unsqueeze(-2) + self.null_logit  # [*B, 1, M(j)]
+        weight = torch.softmax(torch.cat([scores, null_scores], -2), dim=-2)
+        return weight[..., :-1, :], weight[..., -1:, :]
 
     def attention_values(self, state_value: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``u_k = f([e_k, a_k])`` from ``value_state(e_k)`` and a (one-hot or soft) action."""
@@ -138,11 +157,13 @@ class PRDCriticNet(nn.Module):
                 f"got {tuple(probs.shape)}"
             )
         embedding = self.state_embed(observation)  # [*B, M, d]
-        weight = self.attention(embedding)  # [*B, M(k), M(j)]
+        weight, null_weight = self._attention(embedding)  # [*B, M(k), M(j)], [*B, 1, M(j)]
         state_value = self.value_state(embedding)
         u_act = self.attention_values(state_value, action)  # [*B, M, d]
         u_pol = self.attention_values(state_value, probs.to(embedding.dtype))
         column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
+        if null_weight is not None:  # + w_0j u_0: no action of anyone's in it
+            column = column + null_weight.transpose(-1, -2) * self.null_value
         # g's first layer is linear, so apply it before expanding to pairs:
         # W h_ij + b = (W column_j + b) + w_ij · W (u_i^pol − u_i^act)
         first = self.head if isinstance(self.head, nn.Linear) else self.head[0]
@@ -253,6 +274,7 @@ class PRDCritic(TensorDictModule):
         hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
+        null_attention: bool = False,
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -263,6 +285,7 @@ class PRDCritic(TensorDictModule):
             hidden_dim=hidden_dim,
             activation_class=activation_class,
             pair_chunk_elements=pair_chunk_elements,
+            null_attention=null_attention,
         )
         super().__init__(
             net,
