@@ -21,6 +21,7 @@ from omegaconf import OmegaConf
 
 from torchrl_prd import PRDLoss
 from torchrl_prd.analysis import (
+    attention_recovery,
     checkpoint_gradient_variance,
     collect_episodes,
     gradient_variance_statistics,
@@ -330,3 +331,46 @@ def test_precision_recall_shape_errors():
         relevant_set_precision_recall(torch.ones(3, 3, dtype=torch.bool), torch.ones(4, 4))
     with pytest.raises(ValueError, match=r"\[M, M\]"):
         relevant_set_precision_recall(torch.ones(3, 4, dtype=torch.bool), torch.ones(3, 4))
+
+
+def naive_attention_recovery(weight, influence):
+    """Per-sample, per-column loops of :func:`attention_recovery`'s three statistics."""
+    mass, hits, uninfluenced = [], [], []
+    for w in weight.reshape(-1, *weight.shape[-2:]):
+        for j in range(w.shape[-1]):
+            influencers = [i for i in range(w.shape[-2]) if influence[i, j]]
+            if influencers:
+                mass.append(sum(w[i, j].item() for i in influencers))
+                hits.append(float(int(w[:, j].argmax()) in influencers))
+            else:
+                uninfluenced.append(w[:, j].sum().item())
+    mean = lambda xs: sum(xs) / len(xs) if xs else math.nan  # noqa: E731
+    return {"influencer_mass": mean(mass), "top1_accuracy": mean(hits),
+            "uninfluenced_mass": mean(uninfluenced)}
+
+
+def test_attention_recovery_matches_a_loop():
+    g = torch.Generator().manual_seed(0)
+    # column 2 has no influencer; columns sum to less than 1 (a null slot took the rest)
+    influence = torch.tensor([[1, 0, 0, 1], [1, 1, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]]).bool()
+    weight = torch.softmax(torch.randn(5, 2, 5, 4, generator=g), -2)[..., :4, :]
+    out = attention_recovery(weight, influence)
+    expected = naive_attention_recovery(weight, influence)
+    assert out.keys() == expected.keys()
+    for name in out:
+        assert out[name] == pytest.approx(expected[name], abs=1e-6), name
+
+
+def test_attention_recovery_on_hand_built_attention():
+    influence = torch.tensor([[1, 0, 0], [1, 1, 0], [0, 0, 0]]).bool()  # column 2: nobody
+    # column 0 puts 0.3 + 0.5 on its influencers but its argmax (0.5) is one of them;
+    # column 1 puts 0.2 on its influencer and its argmax on agent 2 (wrong)
+    weight = torch.tensor([[0.3, 0.0, 0.1], [0.5, 0.2, 0.1], [0.2, 0.8, 0.3]])
+    out = attention_recovery(weight, influence)
+    assert out["influencer_mass"] == pytest.approx((0.8 + 0.2) / 2)
+    assert out["top1_accuracy"] == pytest.approx(0.5)
+    assert out["uninfluenced_mass"] == pytest.approx(0.5)
+    every = attention_recovery(weight, torch.ones(3, 3, dtype=torch.bool))
+    assert math.isnan(every["uninfluenced_mass"])
+    with pytest.raises(ValueError, match=r"\[M, M\]"):
+        attention_recovery(weight, torch.ones(4, 4))

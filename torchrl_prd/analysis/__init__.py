@@ -9,7 +9,7 @@ from torchrl_prd.analysis.grad_variance import (
     policy_gradient_variance,
     run_checkpoints,
 )
-from torchrl_prd.analysis.relevance import relevant_set_precision_recall
+from torchrl_prd.analysis.relevance import attention_recovery, relevant_set_precision_recall
 from torchrl_prd.analysis.runs import (
     aggregate_curves,
     align_curves,
@@ -25,6 +25,7 @@ from torchrl_prd.analysis.runs import (
 )
 
 __all__ = [
+    "attention_recovery",
     "relevant_set_precision_recall",
     "Run",
     "Curve",

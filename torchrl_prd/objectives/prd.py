@@ -228,6 +228,7 @@ class PRDLoss(LossModule):
     def out_keys(self):
         keys = ["loss_objective", "loss_critic", "loss_entropy", "entropy"]
         keys += ["relevance_threshold", "relevant_set_size", "explained_variance"]
+        keys += ["value_out_of_range"]
         return keys + (["clip_fraction"] if self.clip_epsilon is not None else [])
 
     @property
@@ -302,6 +303,19 @@ class PRDLoss(LossModule):
         return tensordict
 
     @torch.no_grad()
+    def attention_weight(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The current critic's ``w_ij`` ``[*B, M, M]`` on ``tensordict``'s steps (detached)."""
+        tensordict = tensordict.clone(False)
+        self._check_agents(tensordict)
+        params = self._cached_critic_network_params_detached
+        attention = getattr(self.critic_network, "attention_weight", None)
+        with params.to_module(self.critic_network, preserve_module_state=False):
+            if attention is not None:  # PRDCritic: the weights alone skip the values
+                return attention(tensordict)
+            self._write_probs(tensordict)
+            return self.critic_network(tensordict).get(self.tensor_keys.attention_weight)
+
+    @torch.no_grad()
     def relevant_set(
         self, tensordict: TensorDictBase, threshold: float | None = None
     ) -> torch.Tensor:
@@ -311,16 +325,7 @@ class PRDLoss(LossModule):
         relevant set; ``threshold`` defaults to the loss's current ε. This is PRD's set in every
         mode (only ``"prd"`` trains with it), for comparison with a task's influence graph.
         """
-        tensordict = tensordict.clone(False)
-        self._check_agents(tensordict)
-        params = self._cached_critic_network_params_detached
-        attention = getattr(self.critic_network, "attention_weight", None)
-        with params.to_module(self.critic_network, preserve_module_state=False):
-            if attention is not None:  # PRDCritic: the weights alone skip the values
-                weight = attention(tensordict)
-            else:
-                self._write_probs(tensordict)
-                weight = self.critic_network(tensordict).get(self.tensor_keys.attention_weight)
+        weight = self.attention_weight(tensordict)
         return weight > (self.relevance_threshold if threshold is None else threshold)
 
     def agent_advantage(
@@ -355,6 +360,21 @@ class PRDLoss(LossModule):
             value, _ = self._critic_values(tensordict)
         loss = distance_loss(value, target.detach(), loss_function=self.loss_critic_type)
         return self.critic_coeff * loss, explained_variance(value, target)
+
+    @staticmethod
+    def value_out_of_range(value: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Fraction of ``V_ij`` outside the batch's range of TD(λ) targets of stream j.
+
+        The range of each stream is widened by 10 % of the spread of all targets (a constant
+        stream has a range of zero width). A critic that fits its targets stays inside; a
+        diverging one leaves it long before its loss says so (a Huber loss over M² streams).
+        """
+        value, target = value.detach(), target.detach()
+        batch_dims = tuple(range(value.ndim - 3))
+        low, high = target.amin(batch_dims + (-3,)), target.amax(batch_dims + (-3,))  # per j
+        margin = 0.1 * (high.amax() - low.amin())
+        outside = (value < (low - margin).unsqueeze(-3)) | (value > (high + margin).unsqueeze(-3))
+        return outside.float().mean()
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -400,5 +420,9 @@ class PRDLoss(LossModule):
         td_out.set("relevance_threshold", self.relevance_threshold.detach().clone())
         td_out.set("relevant_set_size", gate.sum(-1).mean())
         td_out.set("explained_variance", ev)
+        td_out.set(
+            "value_out_of_range",
+            self.value_out_of_range(value, tensordict.get(self.tensor_keys.value_target)),
+        )
         return td_out
 

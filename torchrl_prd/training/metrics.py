@@ -1,13 +1,15 @@
 """What a training iteration reports: episode rewards, task infos, relevant-set recovery."""
 from __future__ import annotations
 
+import math
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_prd.analysis import relevant_set_precision_recall
+from torchrl_prd.analysis import attention_recovery, relevant_set_precision_recall
 from torchrl_prd.objectives import PRDLoss
 
 __all__ = ["episode_metrics", "relevance_metrics", "evaluate", "flat_hparams"]
@@ -53,14 +55,26 @@ def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> 
 def relevance_metrics(
     loss: PRDLoss, data: TensorDictBase, influence: torch.Tensor
 ) -> dict[str, float]:
-    """Size of the learned relevant sets ``w_ij > ε`` and their precision/recall vs the task."""
-    relevant = loss.relevant_set(data)
+    """The learned relevant sets ``w_ij > ε`` and the attention behind them, against the task.
+
+    Set size (mean |R_i|) and precision/recall at the loss's ε, plus the threshold-free
+    attention mass on true influencers, top-1 accuracy and the agent mass of uninfluenced
+    streams (:func:`~torchrl_prd.analysis.attention_recovery`).
+    """
+    weight = loss.attention_weight(data)
+    relevant = weight > loss.relevance_threshold
     precision, recall = relevant_set_precision_recall(relevant, influence)
-    return {
+    metrics = {
         "train/relevance/set_size": relevant.float().sum(-1).mean().item(),
         "train/relevance/precision": precision,
         "train/relevance/recall": recall,
     }
+    recovery = attention_recovery(weight, influence)
+    # a statistic over an empty set of streams (e.g. no uninfluenced stream) is not logged
+    metrics.update(
+        {f"train/relevance/{name}": v for name, v in recovery.items() if not math.isnan(v)}
+    )
+    return metrics
 
 
 @torch.no_grad()
