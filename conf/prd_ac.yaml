@@ -25,6 +25,7 @@ model:
   prd_critic:
     embed_dim: 128        # embeddings, keys, queries and values (paper: 128)
     hidden_dim: null      # null: the paper's linear output layer; N: an MLP with N hidden units
+    null_attention: false # true: a null slot in each column's softmax (a stream may attend to nobody)
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
 
@@ -32,6 +33,7 @@ optim:
   actor_lr: 1.0e-3
   critic_lr: 1.0e-2
   max_grad_norm: 0.5
+  critic_minibatch_episodes: 2  # critic-only steps on minibatches of N episodes (0: none); paper: 1 step/episode
 
 loss:
   gamma: 0.99

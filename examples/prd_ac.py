@@ -23,6 +23,7 @@ from tqdm import tqdm
 from torchrl_prd.envs import influence_graph, task_info_keys
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
+    critic_minibatches,
     episode_metrics,
     evaluate,
     flat_hparams,
@@ -123,6 +124,7 @@ def train(cfg: DictConfig) -> dict[str, float]:  # noqa: C901 - reads top to bot
             terms = update(
                 loss, data, actor_optim, critic_optim,
                 max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
+                critic_minibatches=critic_minibatches(cfg),
                 target_updater=target_updater, threshold=threshold,
             )
         except NonFiniteLossError as err:

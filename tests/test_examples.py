@@ -11,7 +11,15 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from torchrl_prd.training import ConfigError, load_checkpoint, validate_config
+from torchrl_prd.training import (
+    ConfigError,
+    load_checkpoint,
+    make_actor,
+    make_loss,
+    make_task_env,
+    make_threshold_schedule,
+    validate_config,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "prd_ac.py"
@@ -87,11 +95,40 @@ def test_bad_config_stops_before_training_naming_the_option(tmp_path):
         ("algorithm.mode=prd_hard", "algorithm.mode='prd_hard' must be one of"),
         ("loss.gamma=1.5", "loss.gamma=1.5 must lie in [0, 1]"),
         ("optim.actor_lr=0", "optim.actor_lr=0 must be > 0"),
+        ("optim.critic_minibatch_episodes=-1",
+         "optim.critic_minibatch_episodes must be an integer >= 0"),
     ],
 )
 def test_config_validation(override, message):
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("(", r"\(")):
         validate_config(tiny_config(override))
+
+
+@pytest.mark.parametrize("per_agent,expected", [(False, 0.01), (True, 0.01 / 2)])
+def test_relevance_threshold_can_be_relative_to_the_number_of_agents(per_agent, expected):
+    cfg = tiny_config("algorithm.relevance_threshold.episodes=0",
+                      f"algorithm.relevance_threshold.per_agent={per_agent}")
+    env = make_task_env(cfg, num_envs=1, seed=0)
+    loss = make_loss(cfg, env, make_actor(cfg, env))
+    make_threshold_schedule(cfg, loss)
+    assert float(loss.relevance_threshold) == pytest.approx(expected)
+
+
+def test_critic_minibatches_give_the_critic_its_own_steps(train, tmp_path, monkeypatch):
+    steps = {}
+    for size in (0, 1, 2):  # episodes per critic minibatch, of the 3 a batch holds
+        (tmp_path / str(size)).mkdir()
+        monkeypatch.chdir(tmp_path / str(size))
+        train(tiny_config(f"optim.critic_minibatch_episodes={size}"))
+        state = load_checkpoint(tmp_path / str(size) / "checkpoints" / "last.pt")
+        steps[size] = {
+            optim: {int(s["step"]) for s in state[optim]["state"].values()}
+            for optim in ("actor_optim", "critic_optim")
+        }
+    # two iterations: the actor steps once per batch either way, the critic 1 + minibatches
+    assert steps[0] == {"actor_optim": {2}, "critic_optim": {2}}
+    assert steps[1] == {"actor_optim": {2}, "critic_optim": {2 * (1 + 3)}}
+    assert steps[2] == {"actor_optim": {2}, "critic_optim": {2 * (1 + 2)}}  # ceil(3 / 2)
 
 
 def test_resumed_run_ends_with_the_uninterrupted_parameters(train, tmp_path, monkeypatch):

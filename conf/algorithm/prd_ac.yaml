@@ -12,4 +12,5 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   start: 0.0
   end: 0.01
   episodes: 15000
+  per_agent: false      # true: start and end are fractions c of uniform attention, ε = c / M
 target_update_tau: null # COMA's target critic (soft update); unused by PRD

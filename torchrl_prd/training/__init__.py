@@ -1,5 +1,6 @@
 """Training plumbing shared by the examples: builders, update step, metrics, checkpoints."""
 from torchrl_prd.training.builders import (
+    critic_minibatches,
     env_dims,
     frames_per_batch,
     make_actor,
@@ -23,13 +24,21 @@ from torchrl_prd.training.metrics import (
     flat_hparams,
     relevance_metrics,
 )
-from torchrl_prd.training.update import make_optimizers, NonFiniteLossError, optimise, update
+from torchrl_prd.training.update import (
+    fit_critic,
+    make_optimizers,
+    NonFiniteLossError,
+    optimise,
+    update,
+)
 
 __all__ = [
     "ConfigError",
+    "critic_minibatches",
     "NonFiniteLossError",
     "env_dims",
     "episode_metrics",
+    "fit_critic",
     "evaluate",
     "flat_hparams",
     "frames_per_batch",

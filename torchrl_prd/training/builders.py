@@ -1,6 +1,7 @@
 """Config -> TorchRL objects: the pieces every training example assembles the same way."""
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -21,6 +22,7 @@ __all__ = [
     "make_threshold_schedule",
     "make_target_updater",
     "make_collector",
+    "critic_minibatches",
     "frames_per_batch",
     "start_batch",
 ]
@@ -68,6 +70,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             n_actions=n_actions,
             embed_dim=cfg.model.prd_critic.embed_dim,
             hidden_dim=cfg.model.prd_critic.hidden_dim,
+            null_attention=cfg.model.prd_critic.null_attention,
         )
         loss = PRDLoss(
             actor,
@@ -99,12 +102,16 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
 
 
 def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule | None:
-    """ε from start to end over ``episodes`` episodes (paper: 0 -> 0.01 over 15k); PRD only."""
+    """ε from start to end over ``episodes`` episodes (paper: 0 -> 0.01 over 15k); PRD only.
+
+    With ``per_agent: true`` start and end are fractions of uniform attention, ε = c / M.
+    """
     schedule = cfg.algorithm.get("relevance_threshold")
     if not isinstance(loss, PRDLoss) or schedule is None:
         return None
+    scale = 1.0 / loss.n_agents if schedule.get("per_agent", False) else 1.0
     return LinearSchedule(
-        loss, start=schedule.start, end=schedule.end, num_steps=schedule.episodes
+        loss, start=schedule.start * scale, end=schedule.end * scale, num_steps=schedule.episodes
     )
 
 
@@ -117,6 +124,12 @@ def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate | None:
 def frames_per_batch(cfg: DictConfig) -> int:
     """Whole episodes per iteration: every env (of every worker) runs one full episode."""
     return cfg.collector.num_envs * cfg.collector.num_workers * cfg.task.max_steps
+
+
+def critic_minibatches(cfg: DictConfig) -> int:
+    """Critic-only steps per batch: its episodes in minibatches of ``critic_minibatch_episodes``."""
+    size = cfg.optim.critic_minibatch_episodes
+    return 0 if size == 0 else math.ceil(cfg.collector.num_envs * cfg.collector.num_workers / size)
 
 
 def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):

@@ -53,6 +53,7 @@ def validate_config(cfg: DictConfig) -> None:
     for path in ("task.n_agents", "task.max_steps", "collector.num_envs",
                  "collector.num_workers", "collector.iterations", "algorithm.epochs"):
         _positive_int(cfg, path)
+    _positive_int(cfg, "optim.critic_minibatch_episodes", minimum=0)
     for path in ("eval.interval", "checkpoint.interval", "eval.episodes"):
         _positive_int(cfg, path, minimum=0)
     for path in ("optim.actor_lr", "optim.critic_lr", "optim.max_grad_norm"):

@@ -1,11 +1,17 @@
-"""One optimisation step of an actor-critic loss: actor and critic with their own optimisers."""
+"""The update for one collected batch: a joint actor-critic step, then critic-only steps.
+
+The paper updates actor and critic once per episode. Collecting many episodes per batch keeps
+the actor's step per batch (its gradient averages the batch's episodes) but would starve the
+critic, which must move its attention off uniform before PRD's relevant sets mean anything;
+:func:`fit_critic` gives it minibatch steps of its own.
+"""
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
-__all__ = ["NonFiniteLossError", "make_optimizers", "optimise", "update"]
+__all__ = ["NonFiniteLossError", "fit_critic", "make_optimizers", "optimise", "update"]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -43,18 +49,62 @@ def optimise(
     first = None
     for _ in range(epochs):
         terms = loss(data)
-        for name, value in terms.items():
-            if name.startswith("loss_") and not torch.isfinite(value).all():
-                raise NonFiniteLossError(name, f"{name} is {value.item()}")
+        _check_finite(terms)
         actor_optim.zero_grad(set_to_none=True)
         critic_optim.zero_grad(set_to_none=True)
         (terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]).backward()
         for optim in (actor_optim, critic_optim):
-            params = [p for group in optim.param_groups for p in group["params"]]
-            torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-            optim.step()
+            _clipped_step(optim, max_grad_norm)
         first = terms.detach() if first is None else first
     return first
+
+
+def _check_finite(terms: TensorDictBase) -> None:
+    for name, value in terms.items():
+        if name.startswith("loss_") and not torch.isfinite(value).all():
+            raise NonFiniteLossError(name, f"{name} is {value.item()}")
+
+
+def _clipped_step(optim: torch.optim.Optimizer, max_grad_norm: float) -> None:
+    params = [p for group in optim.param_groups for p in group["params"]]
+    torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+    optim.step()
+
+
+def fit_critic(
+    loss: LossModule,
+    data: TensorDictBase,
+    critic_optim: torch.optim.Optimizer,
+    *,
+    minibatches: int,
+    max_grad_norm: float,
+) -> TensorDictBase | None:
+    """``minibatches`` critic-only steps on disjoint random subsets of ``data``'s environments.
+
+    Each step splits along the first batch dimension (whole trajectories, so the time axis
+    and its returns stay intact) and recomputes the critic's TD(λ) targets on its minibatch
+    with the current critic (the loss does so whenever ``data`` carries no precomputed
+    targets). Only ``loss_critic`` is back-propagated and only the critic's optimiser steps:
+    the actor is untouched. Returns the last step's loss terms (``None`` for 0 minibatches).
+    """
+    if minibatches < 0:
+        raise ValueError(f"minibatches must be >= 0, got {minibatches}")
+    if minibatches == 0:
+        return None
+    n_envs = data.shape[0]
+    if minibatches > n_envs:
+        raise ValueError(
+            f"critic minibatches ({minibatches}) must not exceed the batch's "
+            f"{n_envs} environments (its first dimension)"
+        )
+    terms = None
+    for index in torch.randperm(n_envs, device=data.device).tensor_split(minibatches):
+        terms = loss(data[index])
+        _check_finite(terms)
+        critic_optim.zero_grad(set_to_none=True)
+        terms["loss_critic"].backward()
+        _clipped_step(critic_optim, max_grad_norm)
+    return terms.detach()
 
 
 def update(
@@ -65,17 +115,29 @@ def update(
     *,
     max_grad_norm: float,
     epochs: int = 1,
+    critic_minibatches: int = 0,
     target_updater=None,
     threshold=None,
 ) -> TensorDictBase:
-    """The training update for one collected batch: :func:`optimise`, then the followers.
+    """The training update for one collected batch: :func:`optimise`, :func:`fit_critic`, then
+    the followers.
 
-    A target network (COMA) moves after the step and the ε schedule advances by the number
-    of episodes that ended in ``data`` (the paper schedules ε over episodes).
+    The joint step's terms are returned (the actor's view of the batch); with critic
+    minibatches, ``critic_loss_last`` and ``critic_explained_variance_last`` add the last
+    critic-only step's fit. A target network (COMA) moves after the steps and the ε schedule
+    advances by the number of episodes that ended in ``data`` (the paper schedules ε over
+    episodes).
     """
     terms = optimise(
         loss, data, actor_optim, critic_optim, max_grad_norm=max_grad_norm, epochs=epochs
     )
+    critic_terms = fit_critic(
+        loss, data, critic_optim, minibatches=critic_minibatches, max_grad_norm=max_grad_norm
+    )
+    if critic_terms is not None:
+        terms.set("critic_loss_last", critic_terms["loss_critic"])
+        if "explained_variance" in critic_terms.keys():
+            terms.set("critic_explained_variance_last", critic_terms["explained_variance"])
     if target_updater is not None:
         target_updater.step()
     if threshold is not None:

@@ -1,0 +1,48 @@
+"""Training checks at CPU scale (``-m slow``): PRD's mechanism engages with the defaults."""
+from __future__ import annotations
+
+import csv
+import importlib.util
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+CPU_SCALE = [
+    "collector.iterations=120",
+    "collector.num_envs=32",
+    "algorithm.relevance_threshold.episodes=1280",
+    "checkpoint.interval=0",
+    "eval.interval=0",
+    "progress_bar=false",
+]
+
+pytestmark = pytest.mark.slow
+
+
+def final_mean(run: Path, metric: str, fraction: float = 0.1) -> float:
+    (path,) = run.glob(f"logs/*/scalars/{metric}.csv")
+    values = [float(row[1]) for row in csv.reader(path.open())]
+    tail = values[-max(1, int(len(values) * fraction)):]
+    return sum(tail) / len(tail)
+
+
+@pytest.fixture(scope="module")
+def train():
+    spec = importlib.util.spec_from_file_location("prd_ac_example", ROOT / "examples" / "prd_ac.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.train
+
+
+def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, monkeypatch):
+    """3 840 episodes on paired agents (M = 8): each stream's attention finds the partner."""
+    monkeypatch.chdir(tmp_path)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("prd_ac", overrides=["+task=paired_agents", "task.n_agents=8", *CPU_SCALE])
+    train(cfg)
+    assert final_mean(tmp_path, "train/relevance/precision") >= 0.85
+    assert final_mean(tmp_path, "train/relevance/recall") >= 0.95
+    assert final_mean(tmp_path, "train/relevance/influencer_mass") >= 0.9
+    assert final_mean(tmp_path, "train/value_out_of_range") < 0.05

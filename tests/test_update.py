@@ -1,0 +1,126 @@
+"""The per-batch update: the joint step, the critic's own minibatch steps, and their followers."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import make_actor, make_batch, PerAgentLogits
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_prd import PRDCritic, PRDLoss
+from torchrl_prd.analysis import attention_recovery
+from torchrl_prd.envs import influence_graph, make_env
+from torchrl_prd.training import fit_critic, make_optimizers, update
+
+M, OBS, A = 3, 4, 5
+
+
+def prd_loss(n_agents=M, obs_dim=OBS, embed_dim=16, **critic_kwargs):
+    torch.manual_seed(0)
+    critic = PRDCritic(n_agents, obs_dim, A, embed_dim=embed_dim, **critic_kwargs)
+    loss = PRDLoss(make_actor(PerAgentLogits(n_agents, A)), critic)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9, critic_lmbda=0.8)
+    return loss
+
+
+def snapshot(params):
+    return [p.detach().clone() for p in params.values(True, True)]
+
+
+def changed(before, params):
+    return [not torch.equal(b, p) for b, p in zip(before, params.values(True, True))]
+
+
+def test_critic_steps_touch_only_the_critic():
+    loss = prd_loss()
+    data = make_batch((8, 6), n_agents=M, obs_dim=OBS, n_actions=A)
+    actor_optim, critic_optim = make_optimizers(loss, 1e-2, 1e-2)
+    actor, critic = snapshot(loss.actor_network_params), snapshot(loss.critic_network_params)
+    fit_critic(loss, data, critic_optim, minibatches=4, max_grad_norm=0.5)
+    assert not any(changed(actor, loss.actor_network_params))
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+    assert all(changed(critic, loss.critic_network_params))
+    steps = {int(s["step"]) for s in critic_optim.state.values()}
+    assert steps == {4}  # one optimiser step per minibatch
+    assert not actor_optim.state
+
+
+class RecordingLoss(nn.Module):
+    """A loss stand-in that records which environments (first dim) each call received."""
+
+    def __init__(self):
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(()))
+        self.seen = []
+
+    def forward(self, data):
+        self.seen.append(data["env"][:, 0].tolist())
+        return TensorDict({"loss_critic": (self.weight - data["x"].mean()) ** 2}, [])
+
+
+def test_critic_minibatches_partition_the_environments():
+    data = TensorDict(
+        {"env": torch.arange(10).view(10, 1).expand(10, 4), "x": torch.randn(10, 4)}, [10, 4]
+    )
+    loss = RecordingLoss()
+    optim = torch.optim.SGD(loss.parameters(), lr=0.1)
+    fit_critic(loss, data, optim, minibatches=3, max_grad_norm=1.0)
+    assert len(loss.seen) == 3 and sorted(map(len, loss.seen)) == [3, 3, 4]
+    assert sorted(sum(loss.seen, [])) == list(range(10))  # every episode once, whole
+    assert fit_critic(loss, data, optim, minibatches=0, max_grad_norm=1.0) is None
+    with pytest.raises(ValueError, match="must not exceed the batch's 10 environments"):
+        fit_critic(loss, data, optim, minibatches=11, max_grad_norm=1.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        fit_critic(loss, data, optim, minibatches=-1, max_grad_norm=1.0)
+
+
+def test_update_reports_the_critic_fit_and_steps_the_critic_more():
+    loss = prd_loss()
+    data = make_batch((8, 6), n_agents=M, obs_dim=OBS, n_actions=A)
+    actor_optim, critic_optim = make_optimizers(loss, 1e-2, 1e-2)
+    terms = update(loss, data, actor_optim, critic_optim, max_grad_norm=0.5,
+                   critic_minibatches=4)
+    assert {"critic_loss_last", "critic_explained_variance_last"} <= set(terms.keys())
+    assert {int(s["step"]) for s in actor_optim.state.values()} == {1}
+    assert {int(s["step"]) for s in critic_optim.state.values()} == {5}
+
+
+def goal_directed_policy(noise: float = 0.3):
+    """Pushes each agent along the larger axis of (goal − pos), a random action w.p. ``noise``."""
+
+    def policy(td):
+        obs = td["agents", "observation"]
+        to_goal = obs[..., 4:6] - obs[..., 0:2]
+        x_axis = to_goal[..., 0].abs() >= to_goal[..., 1].abs()
+        action = torch.where(
+            x_axis,
+            torch.where(to_goal[..., 0] > 0, 2, 1),  # +x, -x
+            torch.where(to_goal[..., 1] > 0, 4, 3),  # +y, -y
+        )
+        random = torch.randint_like(action, A)
+        td["agents", "action"] = torch.where(torch.rand(action.shape) < noise, random, action)
+        return td
+
+    return policy
+
+
+@pytest.mark.parametrize("null_attention", [False, True])
+def test_critic_trained_on_fixed_paired_rollouts_attends_to_partners(null_attention):
+    """Agent j's reward is its partner's progress: its value must attend to the partner.
+
+    Nothing in the observations names the partner; the critic has to learn that j's
+    observed partner goal is the goal of the agent it should attend to.
+    """
+    env = make_env("paired_agents", num_envs=32, n_agents=4, max_steps=20, seed=0)
+    torch.manual_seed(0)
+    data = env.rollout(20, goal_directed_policy(), break_when_any_done=False)
+    influence = influence_graph(env)
+    n_agents, obs_dim = env.observation_spec["agents", "observation"].shape[-2:]
+    loss = prd_loss(n_agents, obs_dim, embed_dim=32, null_attention=null_attention)
+    _, critic_optim = make_optimizers(loss, 1e-3, 1e-2)
+    assert attention_recovery(loss.attention_weight(data), influence)["influencer_mass"] < 0.3
+    for _ in range(60):  # 480 critic steps; 1/4 of the mass on partners at initialisation
+        fit_critic(loss, data, critic_optim, minibatches=8, max_grad_norm=0.5)
+    recovery = attention_recovery(loss.attention_weight(data), influence)
+    assert recovery["influencer_mass"] > 0.6, recovery  # the null slot, if any, holds some
+    assert recovery["top1_accuracy"] > 0.8, recovery
