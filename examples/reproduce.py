@@ -3,18 +3,23 @@
     python examples/reproduce.py fig2 [--scale cpu|paper] [--out results]   # reward curves
     python examples/reproduce.py fig3 [--scale ...]    # COMA ablations, paired agents M = 8
     python examples/reproduce.py fig4 [--scale ...]    # gradient variance, PRD vs Shared
-    python examples/reproduce.py relevance [...]      # relevant-set precision/recall plots
+    python examples/reproduce.py relevance [...]      # relevant-set recovery plots
+    python examples/reproduce.py paired30 [...]       # PRD vs Shared at M = 30, long runs + Fig. 4
     python examples/reproduce.py fig2 --dry-run        # print the commands only
+    python examples/reproduce.py fig2 --tasks paired_agents,factory --algorithms prd_ac,shared_ac
 
 Each figure is a Hydra multirun of ``examples/prd_ac.py`` (runs land in
 ``<out>/<figure>/<task>/<algorithm>/seed<k>/``) followed by ``examples/plot.py`` or
-``examples/grad_variance.py``. ``fig3`` reuses the paired-agents PRD-AC, Shared-AC and COMA runs
+``examples/grad_variance.py``; ``--tasks``, ``--algorithms`` and ``--seeds`` run a subset.
+``fig3`` reuses the paired-agents PRD-AC, Shared-AC and COMA runs
 of ``fig2`` at CPU scale (same task size and settings), ``fig4`` the Shared-AC run's
-checkpoints, ``relevance`` the PRD-AC runs' logs; run ``fig2`` first.
+checkpoints, ``relevance`` the PRD-AC runs' logs: run ``fig2`` first. ``paired30`` is
+self-contained: PRD-AC and Shared-AC on paired agents at the paper's M = 30 for 10 240
+episodes (3 seeds at CPU scale), then the gradient-variance ratio along the Shared-AC run.
 
 Scales (``docs/results.md`` lists the exact numbers):
 
-- ``cpu``: 3 seeds, 120 iterations of 32 episodes (3 840 episodes), ε 0 -> 0.01 over the first
+- ``cpu``: 5 seeds, 120 iterations of 32 episodes (3 840 episodes), ε 0 -> 0.01 over the first
   1 280 episodes, paired agents with M = 8 and collision v3 with 3 teams of 4 (M = 12); about
   an hour on 2 CPU cores for fig2.
 - ``paper``: 5 seeds, 30 000 episodes, ε over the first 15 000, the paper's M (30 and 24).
@@ -29,13 +34,21 @@ from pathlib import Path
 
 EXAMPLES = Path(__file__).resolve().parent
 SCALES = {
-    "cpu": dict(seeds="0,1,2", iterations=120, envs=32, eps_episodes=1280, paired=8, v3=12),
+    "cpu": dict(seeds="0,1,2,3,4", iterations=120, envs=32, eps_episodes=1280, paired=8, v3=12),
     "paper": dict(seeds="0,1,2,3,4", iterations=940, envs=32, eps_episodes=15000, paired=30, v3=24),
+}
+# paired30: the paper's M = 30 for longer than the CPU-scale figures, ε over the first 3 200
+PAIRED30 = {
+    "cpu": dict(seeds="0,1,2", iterations=320, envs=32, eps_episodes=3200, paired=30, v3=24),
+    "paper": dict(seeds="0,1,2,3,4", iterations=940, envs=32, eps_episodes=15000, paired=30,
+                  v3=24),
 }
 FIG2_TASKS = ["paired_agents", "collision_v1", "collision_v2", "collision_v3", "social_dilemma",
               "factory"]
-FIG2_ALGORITHMS = "prd_ac,prd_ac_self,shared_ac,greedy_ac,coma"
+FIG2_ALGORITHMS = "prd_ac,shared_ac,greedy_ac,coma"
 FIG3_EXTRA = "shared_ac_mc,global_gae,coma_indiv"
+FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30")
+RELEVANCE_METRICS = ("precision", "recall", "influencer_mass", "top1_accuracy", "set_size")
 
 
 def task_size(task: str, scale: dict) -> list[str]:
@@ -47,12 +60,13 @@ def task_size(task: str, scale: dict) -> list[str]:
 
 
 def train_command(task: str, algorithms: str, scale: dict, sweep_dir: Path, *extra: str):
+    checkpoints = max(scale["iterations"] // 6, 1)  # six points for Fig. 4
     return [
         sys.executable, str(EXAMPLES / "prd_ac.py"), "-m", f"+task={task}",
         *task_size(task, scale), f"algorithm={algorithms}", f"seed={scale['seeds']}",
         f"collector.iterations={scale['iterations']}", f"collector.num_envs={scale['envs']}",
         f"algorithm.relevance_threshold.episodes={scale['eps_episodes']}",
-        "checkpoint.interval=20", "progress_bar=false", f"hydra.sweep.dir={sweep_dir}", *extra,
+        f"checkpoint.interval={checkpoints}", "progress_bar=false", f"hydra.sweep.dir={sweep_dir}", *extra,
     ]
 
 
@@ -60,16 +74,18 @@ def plot_command(*args: str):
     return [sys.executable, str(EXAMPLES / "plot.py"), *args]
 
 
-def commands(figure: str, scale: dict, out: Path) -> list[list[str]]:
+def commands(figure: str, scale: dict, out: Path, tasks: list[str] | None = None,
+             algorithms: str | None = None) -> list[list[str]]:
     fig2 = out / "fig2"
     if figure == "fig2":
-        runs = [train_command(task, FIG2_ALGORITHMS, scale, fig2) for task in FIG2_TASKS]
+        runs = [train_command(task, algorithms or FIG2_ALGORITHMS, scale, fig2)
+                for task in tasks or FIG2_TASKS]
         return runs + [plot_command(str(fig2), "--out", str(fig2 / "fig2.png"),
                                     "--csv", str(fig2 / "fig2_summary.csv"), "--smooth", "5")]
     if figure == "fig3":
         fig3 = out / "fig3"
         paired = [f"task.n_agents={scale['paired']}"]
-        runs = [train_command("paired_agents", FIG3_EXTRA, scale, fig3)]
+        runs = [train_command("paired_agents", algorithms or FIG3_EXTRA, scale, fig3)]
         if scale["paired"] != 8:  # fig2's paired runs have another size: run the rest too
             runs = [train_command("paired_agents", f"prd_ac,shared_ac,coma,{FIG3_EXTRA}",
                                   {**scale, "paired": 8}, fig3)]
@@ -79,29 +95,50 @@ def commands(figure: str, scale: dict, out: Path) -> list[list[str]]:
                                     "--out", str(fig3 / "fig3.png"),
                                     "--csv", str(fig3 / "fig3_summary.csv"), "--smooth", "5")]
     if figure == "fig4":
-        run = fig2 / "paired_agents" / "shared_ac" / "seed0"
-        return [[sys.executable, str(EXAMPLES / "grad_variance.py"), str(run), "--episodes", "100",
-                 "--out", str(out / "fig4")]]
+        return [variance_command(fig2 / "paired_agents" / "shared_ac" / "seed0", out / "fig4")]
     if figure == "relevance":
-        prd_runs = [str(fig2 / task / "prd_ac") for task in FIG2_TASKS]
+        prd_runs = [str(fig2 / task / "prd_ac") for task in tasks or FIG2_TASKS]
         return [
             plot_command(*prd_runs, "--metric", f"train/relevance/{metric}", "--out",
                          str(out / "relevance" / f"{metric}.png"), "--csv",
                          str(out / "relevance" / f"{metric}.csv"), "--smooth", "5")
-            for metric in ("precision", "recall")
+            for metric in RELEVANCE_METRICS
         ]
-    raise SystemExit(f"unknown figure {figure!r}; choose fig2, fig3, fig4 or relevance")
+    if figure == "paired30":
+        runs = out / "paired30"
+        return [
+            train_command("paired_agents", algorithms or "prd_ac,shared_ac", scale, runs),
+            plot_command(str(runs), "--out", str(runs / "reward.png"),
+                         "--csv", str(runs / "reward_summary.csv"), "--smooth", "5"),
+            variance_command(runs / "paired_agents" / "shared_ac" / "seed0", runs / "fig4"),
+        ]
+    raise SystemExit(f"unknown figure {figure!r}; choose one of {FIGURES}")
+
+
+def variance_command(run: Path, out: Path) -> list[str]:
+    return [sys.executable, str(EXAMPLES / "grad_variance.py"), str(run), "--episodes", "100",
+            "--out", str(out)]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("figure", choices=["fig2", "fig3", "fig4", "relevance"])
+    parser.add_argument("figure", choices=FIGURES)
     parser.add_argument("--scale", choices=sorted(SCALES), default="cpu")
     parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--tasks", default=None, help=f"comma-separated subset of {FIG2_TASKS}")
+    parser.add_argument("--algorithms", default=None, help="comma-separated algorithm names")
+    parser.add_argument("--seeds", default=None, help="comma-separated seeds (e.g. 0,1,2)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = parser.parse_args()
+    tasks = args.tasks.split(",") if args.tasks else None
+    unknown = sorted(set(tasks or ()) - set(FIG2_TASKS))
+    if unknown:
+        parser.error(f"unknown tasks {unknown}; choose from {FIG2_TASKS}")
+    scale = dict((PAIRED30 if args.figure == "paired30" else SCALES)[args.scale])
+    if args.seeds:
+        scale["seeds"] = args.seeds
     out = args.out.resolve() / args.scale
-    for command in commands(args.figure, SCALES[args.scale], out):
+    for command in commands(args.figure, scale, out, tasks, args.algorithms):
         print("$", shlex.join(command), flush=True)
         if not args.dry_run:
             (out / "relevance").mkdir(parents=True, exist_ok=True)
