@@ -6,6 +6,7 @@ import torch
 from conftest import make_actor, make_batch, PerAgentLogits
 from tensordict import TensorDict
 from torch import nn
+from torchrl.objectives import SoftUpdate
 
 from torchrl_prd import PRDCritic, PRDLoss
 from torchrl_prd.analysis import attention_recovery
@@ -15,10 +16,10 @@ from torchrl_prd.training import fit_critic, make_optimizers, update
 M, OBS, A = 3, 4, 5
 
 
-def prd_loss(n_agents=M, obs_dim=OBS, embed_dim=16, **critic_kwargs):
+def prd_loss(n_agents=M, obs_dim=OBS, embed_dim=16, target_critic=False, **critic_kwargs):
     torch.manual_seed(0)
     critic = PRDCritic(n_agents, obs_dim, A, embed_dim=embed_dim, **critic_kwargs)
-    loss = PRDLoss(make_actor(PerAgentLogits(n_agents, A)), critic)
+    loss = PRDLoss(make_actor(PerAgentLogits(n_agents, A)), critic, target_critic=target_critic)
     loss.make_value_estimator(gamma=0.9, lmbda=0.9, critic_lmbda=0.8)
     return loss
 
@@ -124,3 +125,30 @@ def test_critic_trained_on_fixed_paired_rollouts_attends_to_partners(null_attent
     recovery = attention_recovery(loss.attention_weight(data), influence)
     assert recovery["influencer_mass"] > 0.6, recovery  # the null slot, if any, holds some
     assert recovery["top1_accuracy"] > 0.8, recovery
+
+
+def test_target_critic_alone_sets_the_bootstrap_and_follows_each_critic_step():
+    loss = prd_loss(target_critic=True)
+    updater = SoftUpdate(loss, tau=0.5)
+    data = make_batch((4, 6), n_agents=M, obs_dim=OBS, n_actions=A)
+    head_bias = ("module", "head", "2", "bias")  # the output layer's bias
+    target = loss.compute_advantage(data)["agents", "pairwise_value_target"]
+    with torch.no_grad():
+        loss.critic_network_params[head_bias] += 1.0  # the online critic moves ...
+    torch.testing.assert_close(
+        loss.compute_advantage(data)["agents", "pairwise_value_target"], target
+    )  # ... the targets do not: they bootstrap from the target copy
+    with torch.no_grad():
+        loss.target_critic_network_params[head_bias] += 1.0
+    assert not torch.allclose(
+        loss.compute_advantage(data)["agents", "pairwise_value_target"], target
+    )
+    actor_optim, critic_optim = make_optimizers(loss, 1e-2, 1e-2)
+    before = snapshot(loss.target_critic_network_params)
+    update(loss, data, actor_optim, critic_optim, max_grad_norm=0.5, critic_minibatches=2,
+           target_updater=updater)
+    assert all(changed(before, loss.target_critic_network_params))
+    gap = [(t - p).abs().max() for t, p in zip(
+        loss.target_critic_network_params.values(True, True),
+        loss.critic_network_params.values(True, True))]
+    assert max(gap) > 0  # a soft copy, not the online critic

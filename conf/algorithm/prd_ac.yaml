@@ -13,4 +13,4 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   end: 0.01
   episodes: 15000
   per_agent: false      # true: start and end are fractions c of uniform attention, ε = c / M
-target_update_tau: null # COMA's target critic (soft update); unused by PRD
+target_update_tau: null # a float: bootstrap from a target critic, soft-updated by it per critic step

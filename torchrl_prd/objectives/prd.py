@@ -69,6 +69,10 @@ class PRDLoss(LossModule):
         entropy_coeff (float): entropy bonus weight. Defaults to 1e-3.
         critic_coeff (float): critic loss weight. Defaults to 1.0.
         loss_critic_type (str): ``"smooth_l1"`` (Huber, default), ``"l2"`` or ``"l1"``.
+        target_critic (bool): bootstrap the TD(λ) targets and the advantages' next values
+            from a target copy of the critic (``target_critic_network_params``), moved by
+            :class:`~torchrl.objectives.SoftUpdate`; ``False`` (default, the paper)
+            bootstraps from the current critic.
         group (str): agent group. Defaults to ``"agents"``.
         reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"``.
 
@@ -77,7 +81,8 @@ class PRDLoss(LossModule):
 
     Output keys: ``loss_objective``, ``loss_critic``, ``loss_entropy`` and diagnostics
     ``entropy``, ``relevance_threshold``, ``relevant_set_size`` (mean Σ_j g_ij),
-    ``explained_variance`` (of ``V_ij``), plus ``clip_fraction`` with clipping.
+    ``explained_variance`` (of ``V_ij``), ``value_out_of_range`` (see
+    :meth:`value_out_of_range`), plus ``clip_fraction`` with clipping.
 
     Examples:
         >>> import torch
@@ -146,6 +151,7 @@ class PRDLoss(LossModule):
         entropy_coeff: float = 1e-3,
         critic_coeff: float = 1.0,
         loss_critic_type: str = "smooth_l1",
+        target_critic: bool = False,
         group: str = "agents",
         reduction: str = "mean",
         **kwargs,
@@ -177,7 +183,10 @@ class PRDLoss(LossModule):
         self.group = group
         self.n_agents = getattr(critic_network, "n_agents", None)
         self.convert_to_functional(actor_network, "actor_network")
-        self.convert_to_functional(critic_network, "critic_network")
+        self.target_critic = target_critic
+        self.convert_to_functional(
+            critic_network, "critic_network", create_target_params=target_critic
+        )
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
         self.register_coeff_buffer("entropy_coeff", float(entropy_coeff))
         self.register_coeff_buffer("critic_coeff", float(critic_coeff))
@@ -299,7 +308,7 @@ class PRDLoss(LossModule):
         tensordict = tensordict.clone(False)
         self._check_agents(tensordict)
         self._write_probs(tensordict)
-        self.value_estimator(tensordict, params=self._cached_critic_network_params_detached)
+        self._estimate(tensordict)
         return tensordict
 
     @torch.no_grad()
@@ -339,6 +348,15 @@ class PRDLoss(LossModule):
             )
         gate = self.credit_gate(attention_weight)
         return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2), gate
+
+    def _estimate(self, tensordict: TensorDictBase, value: torch.Tensor | None = None) -> None:
+        """Pairwise advantages and TD(λ) targets; bootstraps from the target critic if any."""
+        self.value_estimator(
+            tensordict,
+            params=self._cached_critic_network_params_detached,
+            target_params=self.target_critic_network_params if self.target_critic else None,
+            value=value,
+        )
 
     def _critic_values(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``V_ij`` (with gradients into the critic) and ``w_ij`` on ``tensordict``'s steps."""
@@ -384,9 +402,7 @@ class PRDLoss(LossModule):
         # one critic pass serves the critic loss and, detached, the advantages
         value, weight = self._critic_values(tensordict)
         if tensordict.get(self.tensor_keys.advantage, None) is None:
-            self.value_estimator(
-                tensordict, params=self._cached_critic_network_params_detached, value=value
-            )
+            self._estimate(tensordict, value)
         else:  # precomputed (e.g. PPO epochs): keep the gate that came with the advantage
             weight = tensordict.get(self.tensor_keys.attention_weight, weight)
         pairwise_advantage = tensordict.get(self.tensor_keys.advantage)

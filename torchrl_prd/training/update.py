@@ -78,6 +78,7 @@ def fit_critic(
     *,
     minibatches: int,
     max_grad_norm: float,
+    target_updater=None,
 ) -> TensorDictBase | None:
     """``minibatches`` critic-only steps on disjoint random subsets of ``data``'s environments.
 
@@ -85,7 +86,8 @@ def fit_critic(
     and its returns stay intact) and recomputes the critic's TD(λ) targets on its minibatch
     with the current critic (the loss does so whenever ``data`` carries no precomputed
     targets). Only ``loss_critic`` is back-propagated and only the critic's optimiser steps:
-    the actor is untouched. Returns the last step's loss terms (``None`` for 0 minibatches).
+    the actor is untouched; a target network (``target_updater``) follows after every step.
+    Returns the last step's loss terms (``None`` for 0 minibatches).
     """
     if minibatches < 0:
         raise ValueError(f"minibatches must be >= 0, got {minibatches}")
@@ -104,6 +106,8 @@ def fit_critic(
         critic_optim.zero_grad(set_to_none=True)
         terms["loss_critic"].backward()
         _clipped_step(critic_optim, max_grad_norm)
+        if target_updater is not None:
+            target_updater.step()
     return terms.detach()
 
 
@@ -124,22 +128,23 @@ def update(
 
     The joint step's terms are returned (the actor's view of the batch); with critic
     minibatches, ``critic_loss_last`` and ``critic_explained_variance_last`` add the last
-    critic-only step's fit. A target network (COMA) moves after the steps and the ε schedule
-    advances by the number of episodes that ended in ``data`` (the paper schedules ε over
-    episodes).
+    critic-only step's fit. A target network (COMA's, or PRD's with a target critic) moves
+    after every critic step and the ε schedule advances by the number of episodes that ended
+    in ``data`` (the paper schedules ε over episodes).
     """
     terms = optimise(
         loss, data, actor_optim, critic_optim, max_grad_norm=max_grad_norm, epochs=epochs
     )
+    if target_updater is not None:
+        target_updater.step()
     critic_terms = fit_critic(
-        loss, data, critic_optim, minibatches=critic_minibatches, max_grad_norm=max_grad_norm
+        loss, data, critic_optim, minibatches=critic_minibatches, max_grad_norm=max_grad_norm,
+        target_updater=target_updater,
     )
     if critic_terms is not None:
         terms.set("critic_loss_last", critic_terms["loss_critic"])
         if "explained_variance" in critic_terms.keys():
             terms.set("critic_explained_variance_last", critic_terms["explained_variance"])
-    if target_updater is not None:
-        target_updater.step()
     if threshold is not None:
         threshold.step(int(data["next", "done"].sum()))
     return terms
