@@ -6,7 +6,9 @@ query ``q_k``, and one value per action input: ``u_k^act = f([e_k, onehot(a_k)])
 
     w_kj = softmax_k( q_j · κ_k / sqrt(d) )            (each column j sums to 1)
 
-and the value of agent j's reward stream with agent i's action marginalised is
+(keys and queries are layer-normalised first, ``qk_norm=True`` by default, so that the
+logits stay bounded and the softmax cannot saturate onto one agent for good), and the value of
+agent j's reward stream with agent i's action marginalised is
 
     h_ij = Σ_k w_kj u_k^act + w_ij (u_i^pol − u_i^act)     V_ij = g(h_ij)
 
@@ -16,6 +18,18 @@ actions matter to j must be attended to, which is what makes ``w_ij`` a relevanc
 the paper's critic computed in O(M²·d) memory; the research code materialises one attention
 output per i, a ``[*, M, M, M, d]`` tensor. ``V_ij`` is independent of ``a_i`` by construction:
 row i only sees ``u_i`` through ``u_i^pol``.
+
+Attending to nobody (``null_attention=True``). A softmax over agents must put each column's
+mass on some agent, so a stream that no agent influences (a constant reward) still lands in
+someone's relevant set. The null slot is a key ``κ_0``, a value ``u_0`` and a logit offset
+``b_0``, all learned and belonging to no agent:
+
+    w_kj = softmax over {agents k, null}( q_j · κ_k / sqrt(d);  q_j · κ_0 / sqrt(d) + b_0 )
+    h_ij = Σ_k w_kj u_k^act + w_0j u_0 + w_ij (u_i^pol − u_i^act)
+
+``attention_weight`` keeps its ``[*B, M, M]`` agents-only layout, so its columns sum to
+``1 − w_0j`` (the share of stream j that no agent's state explains). ``u_0`` carries no action,
+so ``V_ij`` stays independent of ``a_i`` and the cost stays O(M²·d).
 """
 from __future__ import annotations
 
@@ -47,6 +61,10 @@ class PRDCriticNet(nn.Module):
         activation_class (type): activation of every MLP (parameter-free). Defaults to
             ``nn.LeakyReLU``.
         pair_chunk_elements (int): most elements of the per-pair hidden layer built at once.
+        null_attention (bool): add the null slot (module docstring): columns of W then sum to
+            ``1 − w_0j`` instead of 1. Defaults to ``False``.
+        qk_norm (bool): layer-normalise keys and queries before their dot product. Defaults
+            to ``True``.
     """
 
     def __init__(
@@ -60,6 +78,7 @@ class PRDCriticNet(nn.Module):
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
         null_attention: bool = False,
+        qk_norm: bool = True,
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -75,6 +94,9 @@ class PRDCriticNet(nn.Module):
         self.state_embed = nn.Sequential(nn.Linear(observation_dim, embed_dim), activation_class())
         self.key = nn.Linear(embed_dim, embed_dim, bias=False)
         self.query = nn.Linear(embed_dim, embed_dim, bias=False)
+        # normalised keys and queries bound the attention logits (|q·κ|/sqrt(d) <= sqrt(d))
+        self.key_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
+        self.query_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
         # f([e_k, a_k]) = act(W_e e_k + W_a a_k + b): the state part is shared by u^act, u^pol
         self.value_state = nn.Linear(embed_dim, embed_dim)
         self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
@@ -101,8 +123,8 @@ class PRDCriticNet(nn.Module):
     def _attention(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Agents' weights ``[*B, M(k), M(j)]`` and the null slot's ``[*B, 1, M(j)]`` (or None)."""
         scale = 1.0 / math.sqrt(self.embed_dim)
-        query = self.query(embedding) * scale
-        scores = self.key(embedding) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
+        query = self.query_norm(self.query(embedding)) * scale
+        scores = self.key_norm(self.key(embedding)) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
         if self.null_key is None:
             return torch.softmax(scores, dim=-2), None
         null_scores = (query @ self.null_key).unsqueeze(-2) + self.null_logit  # [*B, 1, M(j)]
@@ -236,7 +258,7 @@ class PRDCritic(TensorDictModule):
     Writes ``(group, "pairwise_value")`` ``[*B, M, M, 1]`` with ``[..., i, j, 0] = V_ij`` (the
     value of agent j's reward stream given every action but agent i's) and
     ``(group, "attention_weight")`` ``[*B, M, M]`` with ``[..., i, j] = w_ij`` (the weight agent
-    j's value places on agent i; each column sums to 1).
+    j's value places on agent i; each column sums to 1, or to ``1 − w_0j`` with the null slot).
 
     Args:
         n_agents (int): number of agents M.
@@ -250,6 +272,13 @@ class PRDCritic(TensorDictModule):
         activation_class (type): MLP activation (parameter-free).
         pair_chunk_elements (int): most elements of the per-pair hidden layer built at once
             (bounds memory on large batches).
+        null_attention (bool): a learned null slot in every column's softmax, so that a stream
+            can attend to nobody; ``attention_weight``'s columns then sum to ``1 − w_0j``.
+            Defaults to ``False`` (see ``docs/results.md`` for the measurements behind it).
+        qk_norm (bool): layer-normalise keys and queries, which bounds the attention logits
+            by ``sqrt(d)``. Without it, at the paper's critic learning rate, the softmax can
+            saturate onto one agent for every column (seen on ``factory``), after which no
+            gradient reaches the other agents' scores. Defaults to ``True``.
         group (str): the agent group key. Defaults to ``"agents"``.
 
     Examples:
@@ -275,6 +304,7 @@ class PRDCritic(TensorDictModule):
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
         null_attention: bool = False,
+        qk_norm: bool = True,
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -286,6 +316,7 @@ class PRDCritic(TensorDictModule):
             activation_class=activation_class,
             pair_chunk_elements=pair_chunk_elements,
             null_attention=null_attention,
+            qk_norm=qk_norm,
         )
         super().__init__(
             net,

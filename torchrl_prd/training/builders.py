@@ -70,7 +70,8 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             n_actions=n_actions,
             embed_dim=cfg.model.prd_critic.embed_dim,
             hidden_dim=cfg.model.prd_critic.hidden_dim,
-            null_attention=cfg.model.prd_critic.null_attention,
+            null_attention=cfg.model.prd_critic.get("null_attention", False),  # runs saved before
+            qk_norm=cfg.model.prd_critic.get("qk_norm", False),  # the option existed
         )
         loss = PRDLoss(
             actor,
@@ -80,6 +81,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             keep_own_stream=algo.get("keep_own_stream", False),
             team_reward=algo.team_reward,
             clip_epsilon=algo.clip_epsilon,
+            target_critic=algo.get("target_update_tau") is not None,
             **common,
         )
         loss.make_value_estimator(
@@ -116,7 +118,8 @@ def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule
 
 
 def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate | None:
-    """COMA's target critic follows the online one with a soft update of rate ``tau``."""
+    """A target critic (COMA's; PRD's when ``tau`` is set) follows the online one by ``tau``
+    after every critic step (a soft update)."""
     tau = cfg.algorithm.get("target_update_tau")
     return None if tau is None else SoftUpdate(loss, tau=tau)
 
