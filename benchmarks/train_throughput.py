@@ -35,6 +35,7 @@ from omegaconf import DictConfig
 from torchrl_prd.envs import influence_graph, task_info_keys, TASKS
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
+    critic_minibatches,
     episode_metrics,
     frames_per_batch,
     make_actor,
@@ -113,6 +114,7 @@ def measure(cfg: DictConfig, *, profile: bool) -> dict[str, float]:
         collected = time.perf_counter()
         update(loss, data, actor_optim, critic_optim,
                max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
+               critic_minibatches=critic_minibatches(cfg),
                target_updater=target_updater, threshold=threshold)
         collector.update_policy_weights_()
         updated = time.perf_counter()

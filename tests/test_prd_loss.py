@@ -298,3 +298,19 @@ def test_keep_own_stream_forces_the_diagonal_only():
         assert torch.equal(gate[off], gate_kept[off])
         assert torch.equal(gate_kept.diagonal(), torch.ones(M))
         assert gate.diagonal()[0] < 1
+
+
+def test_value_out_of_range_counts_values_outside_each_streams_targets():
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(4, 6, 3, 3, 1, generator=g)  # [B, T, M(i), M(j), 1]
+    target[..., 2, :] = -1.0  # stream 2 is constant: a zero-width range, widened by the margin
+    inside = target.clone()
+    assert PRDLoss.value_out_of_range(inside, target) == 0
+    diverged = inside.clone()
+    diverged[0, 0, :, 1] = 1e3  # 3 of the 4 * 6 * 3 * 3 values
+    diverged[1, 0, 0, 2] = -1.01  # within the margin of the constant stream
+    assert PRDLoss.value_out_of_range(diverged, target) == pytest.approx(3 / (4 * 6 * 9))
+    # a value inside another stream's range but outside its own is out of range
+    swapped = inside.clone()
+    swapped[0, 0, 0, 2] = target[..., 0, :].max()
+    assert PRDLoss.value_out_of_range(swapped, target) > 0
