@@ -206,3 +206,16 @@ def test_null_slot_parameters_get_gradients():
     for name in ("null_key", "null_value", "null_logit"):
         grad = getattr(critic.module, name).grad
         assert grad is not None and grad.abs().sum() > 0, name
+
+
+def test_centred_queries_leave_no_preference_shared_by_every_column():
+    """With q_j − mean_j q_j the scores of agent k sum to 0 over columns j, so Σ_j log w_kj
+    is the same for every agent k: no agent can be favoured by all streams at once."""
+    td = critic_input((5,))
+    for centred in (False, True):
+        torch.manual_seed(6)
+        critic = PRDCritic(M, OBS, A, center_queries=centred)
+        weight = critic(td.clone())["agents", "attention_weight"]  # [5, M(k), M(j)]
+        per_agent = weight.log().sum(-1)  # Σ_j log w_kj, [5, M(k)]
+        spread = (per_agent - per_agent.mean(-1, keepdim=True)).abs().max()
+        assert (spread < 1e-4) == centred, (centred, spread)

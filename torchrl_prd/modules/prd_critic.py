@@ -65,6 +65,8 @@ class PRDCriticNet(nn.Module):
             ``1 − w_0j`` instead of 1. Defaults to ``False``.
         qk_norm (bool): layer-normalise keys and queries before their dot product. Defaults
             to ``True``.
+        center_queries (bool): subtract the mean query over agents before the dot product.
+            Defaults to ``True``.
     """
 
     def __init__(
@@ -79,6 +81,7 @@ class PRDCriticNet(nn.Module):
         pair_chunk_elements: int = 2**20,
         null_attention: bool = False,
         qk_norm: bool = True,
+        center_queries: bool = True,
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -97,6 +100,7 @@ class PRDCriticNet(nn.Module):
         # normalised keys and queries bound the attention logits (|q·κ|/sqrt(d) <= sqrt(d))
         self.key_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
         self.query_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
+        self.center_queries = center_queries
         # f([e_k, a_k]) = act(W_e e_k + W_a a_k + b): the state part is shared by u^act, u^pol
         self.value_state = nn.Linear(embed_dim, embed_dim)
         self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
@@ -124,6 +128,8 @@ class PRDCriticNet(nn.Module):
         """Agents' weights ``[*B, M(k), M(j)]`` and the null slot's ``[*B, 1, M(j)]`` (or None)."""
         scale = 1.0 / math.sqrt(self.embed_dim)
         query = self.query_norm(self.query(embedding)) * scale
+        if self.center_queries:  # drop κ_k · mean_j q_j: a preference every column shares
+            query = query - query.mean(-2, keepdim=True)
         scores = self.key_norm(self.key(embedding)) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
         if self.null_key is None:
             return torch.softmax(scores, dim=-2), None
@@ -279,6 +285,11 @@ class PRDCritic(TensorDictModule):
             by ``sqrt(d)``. Without it, at the paper's critic learning rate, the softmax can
             saturate onto one agent for every column (seen on ``factory``), after which no
             gradient reaches the other agents' scores. Defaults to ``True``.
+        center_queries (bool): use ``q_j − mean_j q_j`` as the queries. The scores then lose
+            their part ``κ_k · mean_j q_j``, which is the same for every column j and lets
+            one agent win every column whatever the query (seen on ``social_dilemma`` even
+            with ``qk_norm``); agent k's scores sum to 0 over the columns. Defaults to
+            ``True``.
         group (str): the agent group key. Defaults to ``"agents"``.
 
     Examples:
@@ -305,6 +316,7 @@ class PRDCritic(TensorDictModule):
         pair_chunk_elements: int = 2**20,
         null_attention: bool = False,
         qk_norm: bool = True,
+        center_queries: bool = True,
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -317,6 +329,7 @@ class PRDCritic(TensorDictModule):
             pair_chunk_elements=pair_chunk_elements,
             null_attention=null_attention,
             qk_norm=qk_norm,
+            center_queries=center_queries,
         )
         super().__init__(
             net,

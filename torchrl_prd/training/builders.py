@@ -72,6 +72,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             hidden_dim=cfg.model.prd_critic.hidden_dim,
             null_attention=cfg.model.prd_critic.get("null_attention", False),  # runs saved before
             qk_norm=cfg.model.prd_critic.get("qk_norm", False),  # the option existed
+            center_queries=cfg.model.prd_critic.get("center_queries", False),
         )
         loss = PRDLoss(
             actor,
