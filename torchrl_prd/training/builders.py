@@ -70,8 +70,9 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             n_actions=n_actions,
             embed_dim=cfg.model.prd_critic.embed_dim,
             hidden_dim=cfg.model.prd_critic.hidden_dim,
-            null_attention=cfg.model.prd_critic.get("null_attention", False),  # runs saved before
-            qk_norm=cfg.model.prd_critic.get("qk_norm", False),  # the option existed
+            # .get: a run saved before an option existed was trained without it
+            null_attention=cfg.model.prd_critic.get("null_attention", False),
+            qk_norm=cfg.model.prd_critic.get("qk_norm", False),
             center_queries=cfg.model.prd_critic.get("center_queries", False),
         )
         loss = PRDLoss(
