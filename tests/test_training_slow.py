@@ -1,12 +1,13 @@
 """Training checks at CPU scale (``-m slow``): PRD's mechanism engages with the defaults."""
 from __future__ import annotations
 
-import csv
 import importlib.util
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+
+from torchrl_prd.analysis.runs import read_scalar
 
 ROOT = Path(__file__).resolve().parents[1]
 CPU_SCALE = [
@@ -22,10 +23,9 @@ pytestmark = pytest.mark.slow
 
 
 def final_mean(run: Path, metric: str, fraction: float = 0.1) -> float:
-    (path,) = run.glob(f"logs/*/scalars/{metric}.csv")
-    values = [float(row[1]) for row in csv.reader(path.open())]
-    tail = values[-max(1, int(len(values) * fraction)):]
-    return sum(tail) / len(tail)
+    """Mean of the last ``fraction`` of a logged metric's points (docs/results.md's "final")."""
+    _, values = read_scalar(run, metric)
+    return float(values[-max(1, int(len(values) * fraction)):].mean())
 
 
 @pytest.fixture(scope="module")
