@@ -6,9 +6,10 @@ query ``q_k``, and one value per action input: ``u_k^act = f([e_k, onehot(a_k)])
 
     w_kj = softmax_k( q_j · κ_k / sqrt(d) )            (each column j sums to 1)
 
-(keys and queries are layer-normalised first, ``qk_norm=True`` by default, so that the
-logits stay bounded and the softmax cannot saturate onto one agent for good), and the value of
-agent j's reward stream with agent i's action marginalised is
+(by default keys and queries are layer-normalised, ``qk_norm``, and the queries centred over
+agents, ``center_queries``, so that the softmax neither saturates onto one agent for good nor
+lets one agent win every column whatever the query), and the value of agent j's reward stream
+with agent i's action marginalised is
 
     h_ij = Σ_k w_kj u_k^act + w_ij (u_i^pol − u_i^act)     V_ij = g(h_ij)
 
@@ -97,7 +98,7 @@ class PRDCriticNet(nn.Module):
         self.state_embed = nn.Sequential(nn.Linear(observation_dim, embed_dim), activation_class())
         self.key = nn.Linear(embed_dim, embed_dim, bias=False)
         self.query = nn.Linear(embed_dim, embed_dim, bias=False)
-        # normalised keys and queries bound the attention logits (|q·κ|/sqrt(d) <= sqrt(d))
+        # normalised keys and queries keep the logits at a learned scale (<= sqrt(d) at unit gain)
         self.key_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
         self.query_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
         self.center_queries = center_queries
@@ -281,8 +282,8 @@ class PRDCritic(TensorDictModule):
         null_attention (bool): a learned null slot in every column's softmax, so that a stream
             can attend to nobody; ``attention_weight``'s columns then sum to ``1 − w_0j``.
             Defaults to ``False`` (see ``docs/results.md`` for the measurements behind it).
-        qk_norm (bool): layer-normalise keys and queries, which bounds the attention logits
-            by ``sqrt(d)``. Without it, at the paper's critic learning rate, the softmax can
+        qk_norm (bool): layer-normalise keys and queries, which keeps the attention logits at
+            the scale of LayerNorm's learned gain (at most ``sqrt(d)`` at unit gain). Without it, at the paper's critic learning rate, the softmax can
             saturate onto one agent for every column (seen on ``factory``), after which no
             gradient reaches the other agents' scores. Defaults to ``True``.
         center_queries (bool): use ``q_j − mean_j q_j`` as the queries. The scores then lose
