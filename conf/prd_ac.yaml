@@ -26,7 +26,7 @@ model:
     embed_dim: 128        # embeddings, keys, queries and values (paper: 128)
     hidden_dim: null      # null: the paper's linear output layer; N: an MLP with N hidden units
     null_attention: false # true: a null slot in each column's softmax (a stream may attend to nobody)
-    qk_norm: true         # LayerNorm on keys and queries: bounded logits, no collapse onto one agent
+    qk_norm: true         # LayerNorm on keys and queries: no saturation onto one agent
     center_queries: true  # queries minus their mean over agents: no score shared by every column
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
