@@ -126,15 +126,20 @@ def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate | None:
     return None if tau is None else SoftUpdate(loss, tau=tau)
 
 
+def episodes_per_batch(cfg: DictConfig) -> int:
+    """Every env of every worker runs one full episode per iteration."""
+    return cfg.collector.num_envs * cfg.collector.num_workers
+
+
 def frames_per_batch(cfg: DictConfig) -> int:
-    """Whole episodes per iteration: every env (of every worker) runs one full episode."""
-    return cfg.collector.num_envs * cfg.collector.num_workers * cfg.task.max_steps
+    """Whole episodes per iteration: :func:`episodes_per_batch` episodes of ``max_steps``."""
+    return episodes_per_batch(cfg) * cfg.task.max_steps
 
 
 def critic_minibatches(cfg: DictConfig) -> int:
     """Critic-only steps per batch: its episodes in minibatches of ``critic_minibatch_episodes``."""
     size = cfg.optim.critic_minibatch_episodes
-    return 0 if size == 0 else math.ceil(cfg.collector.num_envs * cfg.collector.num_workers / size)
+    return 0 if size == 0 else math.ceil(episodes_per_batch(cfg) / size)
 
 
 def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):

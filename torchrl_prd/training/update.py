@@ -99,7 +99,6 @@ def fit_critic(
             f"critic minibatches ({minibatches}) must not exceed the batch's "
             f"{n_envs} environments (its first dimension)"
         )
-    terms = None
     for index in torch.randperm(n_envs, device=data.device).tensor_split(minibatches):
         terms = loss(data[index])
         _check_finite(terms)
