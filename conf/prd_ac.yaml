@@ -28,6 +28,7 @@ model:
     null_attention: false # true: a null slot in each column's softmax (a stream may attend to nobody)
     qk_norm: true         # LayerNorm on keys and queries: no saturation onto one agent
     center_queries: true  # queries minus their mean over agents: no score shared by every column
+    normalizer: softmax   # softmax | entmax15 | sparsemax (sparse: exact zeros in W)
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
 

@@ -219,3 +219,49 @@ def test_centred_queries_leave_no_preference_shared_by_every_column():
         per_agent = weight.log().sum(-1)  # Σ_j log w_kj, [5, M(k)]
         spread = (per_agent - per_agent.mean(-1, keepdim=True)).abs().max()
         assert (spread < 1e-4) == centred, (centred, spread)
+
+
+def sharp_critic(normalizer, null_attention=False):
+    """A critic whose attention logits are large enough for a sparse normaliser to cut agents."""
+    torch.manual_seed(2)
+    critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=16, normalizer=normalizer,
+                       null_attention=null_attention)
+    with torch.no_grad():
+        critic.module.key_norm.weight.mul_(4.0)
+        critic.module.query_norm.weight.mul_(4.0)
+    return critic
+
+
+@pytest.mark.parametrize("null_attention", [False, True])
+@pytest.mark.parametrize("normalizer", ["entmax15", "sparsemax"])
+def test_sparse_normalizers_cut_agents_and_keep_the_paper_properties(normalizer, null_attention):
+    critic = sharp_critic(normalizer, null_attention)
+    td = critic_input((3, 5))
+    out = critic(td.clone())
+    weight = out["agents", "attention_weight"]
+    assert (weight == 0).float().mean() > 0.2  # exact zeros: agents outside the support
+    assert (weight >= 0).all()
+    if null_attention:
+        null = critic.module._attention(critic.module.state_embed(td["agents", "observation"]))[1]
+        torch.testing.assert_close(weight.sum(-2) + null[..., 0, :], torch.ones(3, 5, M))
+    else:
+        torch.testing.assert_close(weight.sum(-2), torch.ones(3, 5, M))
+    a = td["agents"]
+    expected = naive_values(critic.module, a["observation"], a["action"], a["probs"])
+    torch.testing.assert_close(out["agents", "pairwise_value"], expected, rtol=1e-5, atol=1e-5)
+    base = out["agents", "pairwise_value"]
+    for i in range(M):  # V_ij independent of a_i with a sparse support too
+        perturbed = td.clone()
+        perturbed["agents", "action"][..., i] = (td["agents", "action"][..., i] + 1) % A
+        value = critic(perturbed)["agents", "pairwise_value"]
+        torch.testing.assert_close(value[..., i, :, :], base[..., i, :, :])
+
+
+def test_softmax_keeps_every_agent_where_sparse_normalizers_do_not():
+    td = critic_input((3, 5))
+    assert (sharp_critic("softmax")(td.clone())["agents", "attention_weight"] > 0).all()
+
+
+def test_unknown_normalizer_is_named():
+    with pytest.raises(ValueError, match="normalizer must be one of .*'softmaxx'"):
+        PRDCritic(M, OBS, A, normalizer="softmaxx")

@@ -68,6 +68,9 @@ class PRDCriticNet(nn.Module):
             to ``True``.
         center_queries (bool): subtract the mean query over agents before the dot product.
             Defaults to ``True``.
+        normalizer (str): how a column's scores become weights: ``"softmax"`` (default, the
+            paper), or the sparse ``"entmax15"`` / ``"sparsemax"`` (``entmax`` package), which
+            give exact zeros, so ``w_ij > ε`` does not hinge on how small ε is.
     """
 
     def __init__(
@@ -83,6 +86,7 @@ class PRDCriticNet(nn.Module):
         null_attention: bool = False,
         qk_norm: bool = True,
         center_queries: bool = True,
+        normalizer: str = "softmax",
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -102,6 +106,8 @@ class PRDCriticNet(nn.Module):
         self.key_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
         self.query_norm = nn.LayerNorm(embed_dim) if qk_norm else nn.Identity()
         self.center_queries = center_queries
+        self.normalizer = normalizer
+        self._normalize = _normalizer(normalizer)
         # f([e_k, a_k]) = act(W_e e_k + W_a a_k + b): the state part is shared by u^act, u^pol
         self.value_state = nn.Linear(embed_dim, embed_dim)
         self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
@@ -133,9 +139,9 @@ class PRDCriticNet(nn.Module):
             query = query - query.mean(-2, keepdim=True)
         scores = self.key_norm(self.key(embedding)) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
         if self.null_key is None:
-            return torch.softmax(scores, dim=-2), None
+            return self._normalize(scores, dim=-2), None
         null_scores = (query @ self.null_key).unsqueeze(-2) + self.null_logit  # [*B, 1, M(j)]
-        weight = torch.softmax(torch.cat([scores, null_scores], -2), dim=-2)
+        weight = self._normalize(torch.cat([scores, null_scores], -2), dim=-2)
         return weight[..., :-1, :], weight[..., -1:, :]
 
     def attention_values(self, state_value: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -206,6 +212,22 @@ class PRDCriticNet(nn.Module):
             _, activation, last = self.head
             value = self._pair_values(per_column, per_agent, weight, activation, last)
         return value, weight
+
+
+NORMALIZERS = ("softmax", "entmax15", "sparsemax")
+
+
+def _normalizer(name: str):
+    """The column normaliser called ``name``: ``f(scores, dim) -> weights`` summing to 1."""
+    if name == "softmax":
+        return torch.softmax
+    if name not in NORMALIZERS:
+        raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {name!r}")
+    try:
+        import entmax
+    except ImportError as error:
+        raise ImportError(f"normalizer={name!r} needs the entmax package: pip install entmax") from error
+    return getattr(entmax, name)
 
 
 def _pair_head(per_column, per_agent, weight, activation, last_weight, last_bias):
@@ -291,6 +313,8 @@ class PRDCritic(TensorDictModule):
             one agent win every column whatever the query (seen on ``social_dilemma`` even
             with ``qk_norm``); agent k's scores sum to 0 over the columns. Defaults to
             ``True``.
+        normalizer (str): ``"softmax"`` (default), ``"entmax15"`` or ``"sparsemax"``: sparse
+            normalisers put exact zeros in W, so a relevant set is read without tuning ε.
         group (str): the agent group key. Defaults to ``"agents"``.
 
     Examples:
@@ -318,6 +342,7 @@ class PRDCritic(TensorDictModule):
         null_attention: bool = False,
         qk_norm: bool = True,
         center_queries: bool = True,
+        normalizer: str = "softmax",
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -331,6 +356,7 @@ class PRDCritic(TensorDictModule):
             null_attention=null_attention,
             qk_norm=qk_norm,
             center_queries=center_queries,
+            normalizer=normalizer,
         )
         super().__init__(
             net,

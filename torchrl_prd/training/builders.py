@@ -74,6 +74,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             null_attention=cfg.model.prd_critic.get("null_attention", False),
             qk_norm=cfg.model.prd_critic.get("qk_norm", False),
             center_queries=cfg.model.prd_critic.get("center_queries", False),
+            normalizer=cfg.model.prd_critic.get("normalizer", "softmax"),
         )
         loss = PRDLoss(
             actor,
