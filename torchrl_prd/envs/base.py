@@ -37,7 +37,9 @@ Subclass contract:
 
 Optional: ``observation_features()`` (extra ``[B, M, k]`` blocks appended to
 ``[pos, vel, goal]``; like the goal they may change only at resets and in
-:meth:`PointMassScenario.set_state`), ``compute_info()`` and ``update_state_cache()``.
+:meth:`PointMassScenario.set_state`), ``compute_info()`` and ``update_state_cache()``; for
+drawings (:mod:`torchrl_prd.envs.render`) ``colour_groups()`` (who shares a colour: team, cell,
+partner pair) and ``agent_roles()`` (roles drawn as different shapes).
 """
 from __future__ import annotations
 
@@ -59,7 +61,14 @@ from torchrl_prd.envs.dynamics import (
     N_ACTIONS,
 )
 
-__all__ = ["PointMassScenario", "PointMassWorld", "check_int", "pairwise_distance", "uniform"]
+__all__ = [
+    "PointMassScenario",
+    "PointMassWorld",
+    "check_int",
+    "pairwise_distance",
+    "scenario_of",
+    "uniform",
+]
 
 
 def check_int(task: str, name: str, value, *, minimum: int = 1) -> int:
@@ -176,6 +185,19 @@ class PointMassScenario(BaseScenario):
 
     def compute_info(self) -> dict[str, torch.Tensor]:
         return {"at_goal": (self.dist < self.goal_radius).float()}
+
+    def colour_groups(self) -> tuple[str, torch.Tensor]:
+        """What agents drawn in one colour share, and each agent's group ``[M]`` (long).
+
+        The default gives every agent its own colour; tasks with teams, cells or partners
+        colour by those.
+        """
+        return "agent", torch.arange(self.n_agents)
+
+    def agent_roles(self) -> tuple[tuple[str, ...], torch.Tensor]:
+        """Role names and each agent's role ``[M]`` (long, indexing the names); drawings give
+        each role its own shape. The default is one role."""
+        return ("agent",), torch.zeros(self.n_agents, dtype=torch.long)
 
     # --- VMAS interface -----------------------------------------------------------------
     def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> World:
@@ -348,3 +370,24 @@ class PointMassScenario(BaseScenario):
         """``[B, M, n]`` one-hot of a per-agent ``[M]`` index (team, cell)."""
         eye = torch.eye(n, device=self._device)
         return eye[index.to(self._device)].expand(self._batch_dim, -1, -1)
+
+
+def scenario_of(env) -> PointMassScenario:
+    """The :class:`PointMassScenario` inside a task environment (or ``env`` itself).
+
+    Accepts what :func:`~torchrl_prd.envs.make_env` and
+    :func:`~torchrl_prd.envs.make_pettingzoo_env` return, also wrapped by TorchRL's
+    ``PettingZooWrapper``; ``TypeError`` for anything else.
+    """
+    obj = env
+    for _ in range(8):  # TransformedEnv / VmasEnv / vmas Environment / wrappers
+        if isinstance(obj, PointMassScenario):
+            return obj
+        for attr in ("scenario", "base_env", "_env"):
+            inner = getattr(obj, attr, None) if not isinstance(obj, str) else None
+            if inner is not None and not isinstance(inner, str) and inner is not obj:
+                obj = inner
+                break
+        else:
+            break
+    raise TypeError(f"no torchrl_prd task scenario found in {type(env).__name__}")

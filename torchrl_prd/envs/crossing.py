@@ -121,6 +121,10 @@ class _CrossingScenario(PointMassScenario):
     def observation_features(self) -> list[torch.Tensor]:
         return [self._one_hot(self.team, self.n_teams)] if self.observe_team else []
 
+    def colour_groups(self) -> tuple[str, torch.Tensor]:
+        # with one team (v1, v2) a colour per agent tells them apart instead
+        return ("team", self.team) if self.n_teams > 1 else super().colour_groups()
+
     def influence_graph(self) -> torch.Tensor:
         m = self.n_agents
         eye = torch.eye(m, dtype=torch.bool)

@@ -109,6 +109,12 @@ class Factory(PointMassScenario):
             self._one_hot(self.cell, self.n_cells),
         ]
 
+    def colour_groups(self) -> tuple[str, torch.Tensor]:
+        return "cell", self.cell
+
+    def agent_roles(self) -> tuple[tuple[str, ...], torch.Tensor]:
+        return ("supplier", "assembler"), self.is_assembler.long()
+
     def influence_graph(self) -> torch.Tensor:
         m = self.n_agents
         index = torch.arange(m)

@@ -65,6 +65,10 @@ class PairedAgents(PointMassScenario):
         contact = (pairwise_distance(self.pos) < 2 * self.agent_radius).sum(-1) - 1
         return {"collisions": contact.float(), **super().compute_info()}
 
+    def colour_groups(self) -> tuple[str, torch.Tensor]:
+        # the pair (i, M - 1 - i) is numbered by its lower member
+        return "pair", torch.minimum(torch.arange(self.n_agents), self.partner)
+
     def influence_graph(self) -> torch.Tensor:
         graph = torch.zeros(self.n_agents, self.n_agents, dtype=torch.bool)
         graph[torch.arange(self.n_agents), self.partner] = True

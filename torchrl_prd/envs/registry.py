@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEnv
 
-from torchrl_prd.envs.base import check_int, PointMassScenario
+from torchrl_prd.envs.base import check_int, PointMassScenario, scenario_of
 from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
 from torchrl_prd.envs.factory import Factory
 from torchrl_prd.envs.paired_agents import PairedAgents
@@ -108,21 +108,6 @@ def make_env(
     )
 
 
-def _scenario_of(env) -> PointMassScenario:
-    obj = env
-    for _ in range(8):  # TransformedEnv / VmasEnv / vmas Environment / wrappers
-        if isinstance(obj, PointMassScenario):
-            return obj
-        for attr in ("scenario", "base_env", "_env"):
-            inner = getattr(obj, attr, None) if not isinstance(obj, str) else None
-            if inner is not None and not isinstance(inner, str) and inner is not obj:
-                obj = inner
-                break
-        else:
-            break
-    raise TypeError(f"no torchrl_prd task scenario found in {type(env).__name__}")
-
-
 def influence_graph(env: EnvBase | PointMassScenario) -> torch.Tensor:
     """Ground-truth structural influence graph ``[M, M]`` (bool) of a task environment.
 
@@ -131,4 +116,4 @@ def influence_graph(env: EnvBase | PointMassScenario) -> torch.Tensor:
     :func:`~torchrl_prd.envs.make_pettingzoo_env` return (also wrapped by TorchRL's
     ``PettingZooWrapper``), or a scenario.
     """
-    return _scenario_of(env).influence_graph()
+    return scenario_of(env).influence_graph()

@@ -104,6 +104,9 @@ class SocialDilemma(PointMassScenario):
         regions = self.regions.flatten(1).unsqueeze(1).expand(-1, self.n_agents, -1)
         return [regions, self._one_hot(self.team, self.n_teams)]
 
+    def colour_groups(self) -> tuple[str, torch.Tensor]:
+        return "team", self.team
+
     def influence_graph(self) -> torch.Tensor:
         eye = torch.eye(self.n_agents, dtype=torch.bool)
         return eye | (self.team.unsqueeze(1) != self.team.unsqueeze(0))
