@@ -5,6 +5,8 @@ a PettingZoo ``ParallelEnv``; ``influence_graph(env)`` returns the ground-truth
 ``[M, M]`` graph (``[i, j]``: agent i's actions can change agent j's reward) and
 ``task_info_keys(task)`` the per-agent info names. Spawns draw from VMAS's own random
 state; ``get_vmas_rng_state`` / ``set_vmas_rng_state`` checkpoint it (see ``seeding``).
+``render_frame(env, env_index, relevant)`` (also ``env.render(mode="rgb_array")``) draws a
+task headlessly, with a relevant-set matrix as arrows, and ``write_gif`` animates the frames.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from torchrl_prd.envs.factory import Factory
 from torchrl_prd.envs.paired_agents import PairedAgents
 from torchrl_prd.envs.pettingzoo_env import make_pettingzoo_env, PRDParallelEnv
 from torchrl_prd.envs.registry import get_task, influence_graph, make_env, task_info_keys, TASKS
+from torchrl_prd.envs.render import render_frame, write_gif
 from torchrl_prd.envs.seeding import get_vmas_rng_state, set_vmas_rng_state
 from torchrl_prd.envs.social_dilemma import SocialDilemma
 from torchrl_prd.envs.vmas_env import PRDVmasEnv
@@ -34,6 +37,8 @@ __all__ = [
     "influence_graph",
     "make_env",
     "make_pettingzoo_env",
+    "render_frame",
     "set_vmas_rng_state",
     "task_info_keys",
+    "write_gif",
 ]

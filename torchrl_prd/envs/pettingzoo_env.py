@@ -5,19 +5,22 @@
 through ``reset(seed=...)``, no terminations and a truncation of every agent at
 ``max_steps``. It passes ``pettingzoo.test.parallel_api_test`` and TorchRL's
 :class:`~torchrl.envs.libs.pettingzoo.PettingZooWrapper` accepts it (its default group
-is ``"agent"``; infos appear under ``("agent", "info", name)``).
+is ``"agent"``; infos appear under ``("agent", "info", name)``). Built with
+``render_mode="rgb_array"``, ``render()`` returns a headless ``uint8 [H, W, 3]`` frame
+(:mod:`torchrl_prd.envs.render`).
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 import vmas
-from gymnasium import spaces
+from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
 from torchrl_prd.envs.base import check_int, PointMassScenario
 from torchrl_prd.envs.dynamics import N_ACTIONS
 from torchrl_prd.envs.registry import get_task
+from torchrl_prd.envs.render import render_frame
 
 __all__ = ["PRDParallelEnv", "make_pettingzoo_env"]
 
@@ -30,16 +33,24 @@ class PRDParallelEnv(ParallelEnv):
 
     Keyword Args:
         max_steps (int): Steps after which every agent is truncated.
+        render_mode (str, optional): ``"rgb_array"`` makes :meth:`render` return frames.
         **task_kwargs: Task arguments (``n_agents``, ``n_teams`` ...).
     """
 
-    metadata = {"name": "torchrl_prd", "render_modes": [], "is_parallelizable": True}
+    metadata = {"name": "torchrl_prd", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
-    def __init__(self, task: str, *, max_steps: int = 50, **task_kwargs):
+    def __init__(
+        self, task: str, *, max_steps: int = 50, render_mode: str | None = None, **task_kwargs
+    ):
         self.max_steps = check_int("make_pettingzoo_env", "max_steps", max_steps)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode={render_mode!r} is not supported; supported: "
+                f"{self.metadata['render_modes']} or None"
+            )
         self.scenario: PointMassScenario = get_task(task)()
         self.metadata = {**self.metadata, "name": f"torchrl_prd_{task}"}
-        self.render_mode = None
+        self.render_mode = render_mode
         self._env = vmas.make_env(
             self.scenario,
             num_envs=1,
@@ -102,6 +113,21 @@ class PRDParallelEnv(ParallelEnv):
             self.agents = []
         return out
 
+    def render(self, relevant: torch.Tensor | np.ndarray | None = None) -> np.ndarray | None:
+        """The current state as a ``uint8 [H, W, 3]`` frame in ``render_mode="rgb_array"``.
+
+        ``relevant`` (``[M, M]``, ``[i, j]``: agent i credited with agent j's reward stream) adds
+        arrows ``i -> j`` (:func:`~torchrl_prd.envs.render.render_frame`). Without a render
+        mode it warns and returns None, as gymnasium environments do.
+        """
+        if self.render_mode is None:
+            logger.warn(
+                "render() called without a render mode; build the env with "
+                "render_mode='rgb_array' to get frames"
+            )
+            return None
+        return render_frame(self.scenario, 0, relevant, step=self._t)
+
     def _observations(self) -> dict[str, np.ndarray]:
         obs = self.scenario.observations[0].cpu().numpy().astype(np.float32)
         return {name: obs[i] for i, name in enumerate(self.possible_agents)}
@@ -116,7 +142,9 @@ class PRDParallelEnv(ParallelEnv):
         return
 
 
-def make_pettingzoo_env(task: str, *, max_steps: int = 50, **task_kwargs) -> PRDParallelEnv:
+def make_pettingzoo_env(
+    task: str, *, max_steps: int = 50, render_mode: str | None = None, **task_kwargs
+) -> PRDParallelEnv:
     """A PettingZoo ``ParallelEnv`` of ``task`` (see :class:`PRDParallelEnv`).
 
     Examples:
@@ -125,4 +153,4 @@ def make_pettingzoo_env(task: str, *, max_steps: int = 50, **task_kwargs) -> PRD
         >>> env.rollout(10)["next", "agent", "reward"].shape
         torch.Size([10, 9, 1])
     """
-    return PRDParallelEnv(task, max_steps=max_steps, **task_kwargs)
+    return PRDParallelEnv(task, max_steps=max_steps, render_mode=render_mode, **task_kwargs)

@@ -10,15 +10,20 @@ actions ``[B, M]`` become forces in one lookup, the VMAS world integrates them
 (:class:`~torchrl_prd.envs.base.PointMassWorld`: VMAS's update batched over agents), and
 the output TensorDict is filled from the scenario's caches. The result is identical to
 the per-agent path (``tests/test_envs.py`` checks it) and the specs are ``VmasEnv``'s.
+
+``render(mode="rgb_array")`` draws a frame headlessly (:mod:`torchrl_prd.envs.render`) in
+place of VMAS's pyglet viewer, which needs a display.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.libs.vmas import VmasEnv
 
 from torchrl_prd.envs.base import PointMassScenario
 from torchrl_prd.envs.dynamics import discrete_forces, N_ACTIONS
+from torchrl_prd.envs.render import FRAME_SIZE, render_frame
 
 __all__ = ["PRDVmasEnv"]
 
@@ -47,6 +52,29 @@ class PRDVmasEnv(VmasEnv):
     def influence_graph(self) -> torch.Tensor:
         """The task's structural influence graph ``[M, M]`` (see the scenario)."""
         return self.scenario.influence_graph()
+
+    def render(
+        self,
+        mode: str = "rgb_array",
+        env_index: int = 0,
+        relevant: torch.Tensor | np.ndarray | None = None,
+        *,
+        size: int = FRAME_SIZE,
+    ) -> np.ndarray:
+        """Environment ``env_index`` as a ``uint8 [H, size, 3]`` frame, without a display.
+
+        ``relevant`` (``[M, M]``, ``[i, j]``: agent i credited with agent j's reward stream) adds
+        arrows ``i -> j``; see :func:`~torchrl_prd.envs.render.render_frame`.
+        """
+        if mode != "rgb_array":
+            raise ValueError(
+                f"render mode {mode!r} is not supported; supported: ['rgb_array'] (headless "
+                "frames; torchrl_prd.envs.render.write_gif turns them into a GIF)"
+            )
+        steps = self._env.steps
+        # a bad env_index is reported by render_frame
+        step = int(steps[env_index]) if 0 <= env_index < len(steps) else None
+        return render_frame(self.scenario, env_index, relevant, step=step, size=size)
 
     def _output(self, *, with_reward: bool) -> TensorDictBase:
         scenario = self.scenario
