@@ -42,7 +42,7 @@ from torchrl_prd.objectives.utils import (
     group_keys,
     onehot_actions,
 )
-from torchrl_prd.objectives.value import (
+from torchrl_prd.objectives.trajectory import (
     bootstrap_action_input,
     td_lambda_return,
     time_dim_of,

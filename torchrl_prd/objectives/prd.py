@@ -16,7 +16,7 @@ from torchrl.objectives.utils import (
 
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.utils import explained_variance, get_checked, group_keys
-from torchrl_prd.objectives.value import continues, shift_to_next, time_dim_of
+from torchrl_prd.objectives.trajectory import continues, shift_to_next, time_dim_of
 
 __all__ = ["PRDLoss", "PRD_MODES"]
 

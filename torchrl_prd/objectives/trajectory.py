@@ -1,6 +1,7 @@
-"""Time-aware return and advantage helpers shared by every loss in this package.
+"""Helpers along a trajectory's time axis: its dim, shifts to ``t+1``, returns and advantages.
 
-TorchRL's value functionals accept ``[*B, T, *F]`` tensors but need identical shapes and an
+Every loss and estimator of this package reads rollouts ``[*B, T]`` through these. TorchRL's
+value functionals accept ``[*B, T, *F]`` tensors but need identical shapes and an
 explicit ``time_dim`` (the default ``-2`` silently picks a feature axis on ``[B, T, M, M, 1]``).
 These wrappers own that bookkeeping once: they take the root batch's time dimension, expand
 ``done``/``terminated`` and rewards to the value's shape, and refuse any other broadcast.
