@@ -1,5 +1,6 @@
 """Losses, value estimators and schedules."""
-from torchrl_prd.objectives.coma import COMAIndivLoss, COMALoss, COMATDLambdaEstimator
+from torchrl_prd.objectives.coma import COMAIndivLoss, COMALoss
+from torchrl_prd.objectives.coma_td_lambda import COMATDLambdaEstimator
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE
 from torchrl_prd.objectives.prd import PRD_MODES, PRDLoss
 from torchrl_prd.objectives.schedules import LinearSchedule
