@@ -131,7 +131,7 @@ def test_bad_inputs_name_what_is_wrong():
         critic(wrong_agents)
     bad_action = td.clone()
     bad_action["agents"].set("action", torch.zeros(3, M, 2), inplace=False)
-    with pytest.raises(ValueError, match="one-hot actions must have shape"):
+    with pytest.raises(ValueError, match=r"\('agents', 'action'\): float actions must be one-hot"):
         critic(bad_action)
     with pytest.raises(ValueError, match="must be positive"):
         PRDCritic(0, OBS, A)

@@ -93,6 +93,8 @@ class PRDCriticNet(nn.Module):
         self.n_agents = n_agents
         self.observation_dim = observation_dim
         self.n_actions = n_actions
+        # how error messages name the inputs; PRDCritic puts its tensordict keys here
+        self.input_names = ("observation", "action", "probs")
         self.embed_dim = embed_dim
         self.pair_chunk_elements = pair_chunk_elements
         self.state_embed = nn.Sequential(nn.Linear(observation_dim, embed_dim), activation_class())
@@ -170,20 +172,21 @@ class PRDCriticNet(nn.Module):
     def forward(
         self, observation: torch.Tensor, action: torch.Tensor, probs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        obs_name, action_name, probs_name = self.input_names
         batch_shape = observation.shape[:-1]
         if observation.ndim < 2 or observation.shape[-2:] != (
             self.n_agents,
             self.observation_dim,
         ):
             raise ValueError(
-                f"observation must have shape [*B, n_agents={self.n_agents}, "
+                f"{obs_name!r} must have shape [*B, n_agents={self.n_agents}, "
                 f"observation_dim={self.observation_dim}], got {tuple(observation.shape)}"
             )
-        action = onehot_actions(action, self.n_actions, batch_shape=batch_shape, key="action")
+        action = onehot_actions(action, self.n_actions, batch_shape=batch_shape, key=action_name)
         if probs.shape != action.shape:
             raise ValueError(
-                f"probs must have shape {tuple(action.shape)} (policy probabilities per agent), "
-                f"got {tuple(probs.shape)}"
+                f"{probs_name!r} must have shape {tuple(action.shape)} (policy probabilities per "
+                f"agent), got {tuple(probs.shape)}"
             )
         embedding = self.state_embed(observation)  # [*B, M, d]
         weight, null_weight = self._attention(embedding)  # [*B, M(k), M(j)], [*B, 1, M(j)]
@@ -337,6 +340,7 @@ class PRDCritic(TensorDictModule):
             in_keys=[(group, "observation"), (group, "action"), (group, "probs")],
             out_keys=[(group, "pairwise_value"), (group, "attention_weight")],
         )
+        net.input_names = tuple(self.in_keys)
         self.group = group
 
     def attention_weight(self, tensordict) -> torch.Tensor:

@@ -33,8 +33,17 @@ __all__ = ["PairwiseGAE"]
     "pairwise_gae", default_kwargs={"gamma": 0.99, "lmbda": 0.98, "critic_lmbda": 0.8}
 )
 class PairwiseGAE(ValueEstimatorBase):
-    """GAE advantages ``Â_ij`` and TD(λ') value targets for a pairwise critic.
+    r"""GAE advantages ``Â_ij`` and TD(λ') value targets for a pairwise critic.
 
+    For acting agent i and reward agent j,
+
+    .. math::
+
+        \delta_{ij,t} = r^{(j)}_t + \gamma (1 - \mathrm{term}_t)\, V_{ij}(s_{t+1})
+                        - V_{ij}(s_t), \qquad
+        \hat A_{ij,t} = \sum_{l \ge 0} (\gamma \lambda)^l\, \delta_{ij,t+l}
+
+    within an episode, and the critic's target is the TD(λ') return of the same stream.
     The critic (e.g. :class:`~torchrl_prd.PRDCritic`) is evaluated at ``s_t`` with the actions
     taken and at ``s_{t+1}`` with the actions taken at ``t+1`` — or, where no action was taken
     (a truncation, the batch's last step), the policy's probabilities as a soft action. Agent
@@ -48,10 +57,10 @@ class PairwiseGAE(ValueEstimatorBase):
         critic_lmbda (float): λ of the critic's TD(λ) target. Defaults to 0.8.
         value_network (TensorDictModule): the pairwise critic.
         team_reward (bool): replace every stream by the sum of all agents' rewards.
-        group (str): agent group key, used for the default keys. Defaults to ``"agents"``.
 
-    Writes ``advantage`` (``(group, "pairwise_advantage")``), ``value_target``
-    (``(group, "pairwise_value_target")``) and the critic's outputs into the tensordict.
+    Writes ``advantage`` (``("agents", "pairwise_advantage")``), ``value_target``
+    (``("agents", "pairwise_value_target")``) and the critic's outputs into the tensordict.
+    :class:`~torchrl_prd.PRDLoss` forwards its own keys (``group``, ``set_keys``) to it.
     """
 
     @dataclass

@@ -4,19 +4,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
-from tensordict.utils import NestedKey, unravel_key
-from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import (
-    _cache_values,
-    dispatch_value_estimator,
-    distance_loss,
-)
+from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives.utils import _cache_values, distance_loss
 
+from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
-from torchrl_prd.objectives.utils import explained_variance, get_checked, group_keys
-from torchrl_prd.objectives.trajectory import continues, shift_to_next, time_dim_of
+from torchrl_prd.objectives.utils import explained_variance, get_checked
 
 __all__ = ["PRDLoss", "PRD_MODES"]
 
@@ -24,28 +19,34 @@ __all__ = ["PRDLoss", "PRD_MODES"]
 PRD_MODES = ("prd", "prd_soft", "shared", "greedy")
 
 
-class PRDLoss(LossModule):
+class PRDLoss(CreditAssignmentLoss):
     r"""Partial Reward Decoupling actor-critic loss (PRD-AC) and its baselines.
 
     Agent i's policy gradient keeps only the reward streams of its relevant set
-    (paper, eq. 6):
+    (paper, Sec. IV, "Actor Update"):
 
     .. math::
 
         g_i = \sum_t \nabla_{\theta} \log \pi_i(a_t^{(i)} | s_t)
               \sum_{j:\, w_{ij}(s_t) > \epsilon} \hat A_{ij}(s_t, a_t)
 
-    where ``w_ij`` is the attention agent j's value places on agent i and ``Â_ij`` is the GAE
-    of agent j's reward against the baseline ``V_ij`` (not conditioned on ``a_i``), both from a
-    :class:`~torchrl_prd.PRDCritic`. The critic regresses ``V_ij`` on TD(λ) targets with a Huber
-    loss. ``mode`` selects the gate ``g_ij`` in ``A_i = Σ_j g_ij Â_ij``:
+    where :math:`w_{ij}` is the attention agent j's value places on agent i and
+    :math:`\hat A_{ij}` is the GAE of agent j's reward against the baseline :math:`V_{ij}`
+    (not conditioned on :math:`a_i`), both from a :class:`~torchrl_prd.PRDCritic`. The critic
+    regresses :math:`V_{ij}` on TD(λ) targets with a Huber loss. ``mode`` selects the gate
+    :math:`g_{ij}` in :math:`A_i = \sum_j g_{ij} \hat A_{ij}` (:meth:`credit_gate`):
 
-    - ``"prd"``: ``g_ij = 1[w_ij > ε]`` (PRD-AC; ε is :attr:`relevance_threshold`);
-    - ``"prd_soft"``: ``g_ij = w_ij / max_k w_kj``, the attention rescaled per reward stream so
-      that the most-attended agent gets full credit: uniform attention gives Shared-AC, one-hot
-      attention the hard relevant set;
-    - ``"shared"``: ``g_ij = 1`` (Shared-AC); with GAE λ = 1 it is Shared-AC-MC;
-    - ``"greedy"``: ``g_ij = 1[i = j]`` (Greedy-AC); with ``team_reward=True`` it is Global-GAE.
+    - ``"prd"``: :math:`\mathbb{1}[w_{ij} > \epsilon]` (PRD-AC; ε is
+      :attr:`relevance_threshold`);
+    - ``"prd_soft"``: :math:`w_{ij} / \max_k w_{kj}`, the attention rescaled per reward
+      stream so that the most-attended agent gets full credit: uniform attention gives
+      Shared-AC, one-hot attention the hard relevant set;
+    - ``"shared"``: 1 (Shared-AC); with GAE λ = 1 it is Shared-AC-MC;
+    - ``"greedy"``: :math:`\mathbb{1}[i = j]` (Greedy-AC); with ``team_reward=True`` it is
+      Global-GAE.
+
+    The shared machinery (validation, probabilities for the critic, keys, reduction) is
+    :class:`~torchrl_prd.objectives.credit_assignment.CreditAssignmentLoss`'s.
 
     Args:
         actor_network (ProbabilisticTensorDictSequential): categorical policy writing
@@ -74,14 +75,15 @@ class PRDLoss(LossModule):
             :class:`~torchrl.objectives.SoftUpdate`; ``False`` (default, the paper)
             bootstraps from the current critic.
         group (str): agent group. Defaults to ``"agents"``.
-        reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"``.
+        reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"``; ``None`` (default)
+            means ``"mean"``, as in TorchRL.
 
     Value estimation: ``loss.make_value_estimator("pairwise_gae", gamma=0.99, lmbda=0.98,
     critic_lmbda=0.8)`` (these are the defaults).
 
     Output keys: ``loss_objective``, ``loss_critic``, ``loss_entropy`` and diagnostics
-    ``entropy``, ``relevance_threshold``, ``relevant_set_size`` (mean Σ_j g_ij),
-    ``explained_variance`` (of ``V_ij``), ``value_out_of_range`` (see
+    ``entropy``, ``explained_variance`` (of :math:`V_{ij}`), ``relevance_threshold``,
+    ``relevant_set_size`` (mean :math:`\sum_j g_{ij}`), ``value_out_of_range`` (see
     :meth:`value_out_of_range`), plus ``clip_fraction`` with clipping.
 
     Examples:
@@ -99,44 +101,34 @@ class PRDLoss(LossModule):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        """Keys of the input tensordict (``group`` defaults to ``"agents"``).
+    class _AcceptedKeys(CreditAssignmentLoss._AcceptedKeys):
+        """The shared keys (:class:`CreditAssignmentLoss`), PRD's layouts and its critic's.
 
         Attributes:
-            observation: per-agent observations ``[*B, M, obs]``.
-            action: actions taken ``[*B, M]``.
-            probs: where the loss writes the policy's probabilities for the critic.
-            sample_log_prob: log-probs at collection (read with ``clip_epsilon``).
-            reward: per-agent rewards, read under ``"next"``, ``[*B, M, 1]``.
-            done, terminated: root flags, read under ``"next"``, ``[*B, 1]``.
-            value, attention_weight: the critic's outputs.
-            advantage, value_target: pairwise GAE and TD(λ) targets ``[*B, M, M, 1]``.
+            advantage (NestedKey): pairwise GAE ``Â_ij`` ``[*B, M, M, 1]``; used as given if
+                present (with the ``attention_weight`` that came with it).
+                Defaults to ``("agents", "pairwise_advantage")``.
+            value_target (NestedKey): pairwise TD(λ) targets ``[*B, M, M, 1]``.
+                Defaults to ``("agents", "pairwise_value_target")``.
+            value (NestedKey): the critic's ``V_ij`` ``[*B, M, M, 1]``.
+                Defaults to ``("agents", "pairwise_value")``.
+            attention_weight (NestedKey): the critic's ``w_ij`` ``[*B, M, M]``.
+                Defaults to ``("agents", "attention_weight")``.
+            sample_log_prob (NestedKey): log-probs at collection ``[*B, M]``, read with
+                ``clip_epsilon``. Defaults to ``("agents", "action_log_prob")``.
         """
 
-        observation: NestedKey = ("agents", "observation")
-        action: NestedKey = ("agents", "action")
-        probs: NestedKey = ("agents", "probs")
-        sample_log_prob: NestedKey = ("agents", "action_log_prob")
-        reward: NestedKey = ("agents", "reward")
-        done: NestedKey = "done"
-        terminated: NestedKey = "terminated"
-        value: NestedKey = ("agents", "pairwise_value")
-        attention_weight: NestedKey = ("agents", "attention_weight")
         advantage: NestedKey = ("agents", "pairwise_advantage")
         value_target: NestedKey = ("agents", "pairwise_value_target")
+        value: NestedKey = ("agents", "pairwise_value")
+        attention_weight: NestedKey = ("agents", "attention_weight")
+        sample_log_prob: NestedKey = ("agents", "action_log_prob")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     default_value_estimator = "pairwise_gae"
     SUPPORTED_VALUE_ESTIMATORS = ("pairwise_gae",)
-    _schedulable_buffers = frozenset({"relevance_threshold", "entropy_coeff", "critic_coeff"})
-
-    actor_network: ProbabilisticTensorDictSequential
-    critic_network: TensorDictModule
-    actor_network_params: TensorDictParams
-    critic_network_params: TensorDictParams
-    target_actor_network_params: TensorDictParams
-    target_critic_network_params: TensorDictParams
+    _schedulable_buffers = frozenset({"relevance_threshold"})
 
     def __init__(
         self,
@@ -153,91 +145,37 @@ class PRDLoss(LossModule):
         loss_critic_type: str = "smooth_l1",
         target_critic: bool = False,
         group: str = "agents",
-        reduction: str = "mean",
+        reduction: str | None = None,
         **kwargs,
     ):
-        if kwargs:
-            if {"gamma", "lmbda"} & set(kwargs):
-                raise TypeError(
-                    "PRDLoss takes no gamma/lmbda: use loss.make_value_estimator("
-                    "'pairwise_gae', gamma=..., lmbda=..., critic_lmbda=...)"
-                )
-            raise TypeError(f"PRDLoss got unexpected keyword arguments {sorted(kwargs)}")
+        self._reject_arguments(kwargs)
         if mode not in PRD_MODES:
             raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
         if relevance_threshold < 0:
             raise ValueError(f"relevance_threshold must be >= 0, got {relevance_threshold}")
         if clip_epsilon is not None and not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be None or > 0, got {clip_epsilon}")
-        if loss_critic_type not in ("smooth_l1", "l2", "l1"):
-            raise ValueError(
-                f"loss_critic_type must be 'smooth_l1', 'l2' or 'l1', got {loss_critic_type!r}"
-            )
-        super().__init__()
+        super().__init__(
+            actor_network,
+            critic_network,
+            entropy_coeff=entropy_coeff,
+            critic_coeff=critic_coeff,
+            loss_critic_type=loss_critic_type,
+            target_critic=target_critic,
+            group=group,
+            reduction=reduction,
+        )
         self.mode = mode
         self.keep_own_stream = keep_own_stream
         self.team_reward = team_reward
         self.clip_epsilon = clip_epsilon
-        self.loss_critic_type = loss_critic_type
-        self.reduction = reduction
-        self.group = group
-        self.n_agents = getattr(critic_network, "n_agents", None)
-        self.convert_to_functional(actor_network, "actor_network")
-        self.target_critic = target_critic
-        self.convert_to_functional(
-            critic_network, "critic_network", create_target_params=target_critic
-        )
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
-        self.register_coeff_buffer("entropy_coeff", float(entropy_coeff))
-        self.register_coeff_buffer("critic_coeff", float(critic_coeff))
-        if group != "agents":
-            self.set_keys(**group_keys(self.default_keys, group))
 
-    # -- keys and value estimator ------------------------------------------------------------
+    def _extra_in_keys(self) -> list[NestedKey]:
+        return [self.tensor_keys.sample_log_prob] if self.clip_epsilon is not None else []
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if getattr(self, "_value_estimator", None) is not None:
-            keys = self.tensor_keys
-            self._value_estimator.set_keys(
-                advantage=keys.advantage,
-                value_target=keys.value_target,
-                value=keys.value,
-                attention_weight=keys.attention_weight,
-                reward=keys.reward,
-                done=keys.done,
-                terminated=keys.terminated,
-                action=keys.action,
-                probs=keys.probs,
-            )
-        self._in_keys = None
-
-    def make_value_estimator(self, value_type=None, **hyperparams):
-        value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
-        if value_type is None:
-            return self
-        dispatch_value_estimator(
-            self, value_type, supported=self.SUPPORTED_VALUE_ESTIMATORS, **hp
-        )
-        self._forward_value_estimator_keys()
-        return self
-
-    @property
-    def in_keys(self):
-        if getattr(self, "_in_keys", None) is None:
-            k = self.tensor_keys
-            keys = {*map(unravel_key, self.actor_network.in_keys), k.observation, k.action}
-            next_keys = [*self.actor_network.in_keys, k.observation, k.reward, k.done]
-            keys |= {unravel_key(("next", key)) for key in next_keys + [k.terminated]}
-            if self.clip_epsilon is not None:
-                keys.add(k.sample_log_prob)
-            self._in_keys = sorted(keys, key=str)
-        return self._in_keys
-
-    @property
-    def out_keys(self):
-        keys = ["loss_objective", "loss_critic", "loss_entropy", "entropy"]
-        keys += ["relevance_threshold", "relevant_set_size", "explained_variance"]
-        keys += ["value_out_of_range"]
+    def _diagnostic_keys(self) -> list[str]:
+        keys = ["relevance_threshold", "relevant_set_size", "value_out_of_range"]
         return keys + (["clip_fraction"] if self.clip_epsilon is not None else [])
 
     @property
@@ -245,42 +183,7 @@ class PRDLoss(LossModule):
     def _cached_critic_network_params_detached(self):
         return self.critic_network_params.detach()
 
-    # -- the pieces of the loss --------------------------------------------------------------
-
-    def _check_agents(self, tensordict: TensorDictBase) -> None:
-        obs = get_checked(
-            tensordict, self.tensor_keys.observation, what="per-agent observations [*B, M, obs]"
-        )
-        if obs.ndim < tensordict.batch_dims + 2:
-            raise ValueError(
-                f"{self.tensor_keys.observation!r} must be [*B, M, obs] with root batch "
-                f"{tuple(tensordict.batch_size)}, got {tuple(obs.shape)}"
-            )
-        if self.n_agents is not None and obs.shape[-2] != self.n_agents:
-            raise ValueError(
-                f"{self.tensor_keys.observation!r} holds {obs.shape[-2]} agents but the critic "
-                f"was built for n_agents={self.n_agents}"
-            )
-
-    def _write_probs(self, tensordict: TensorDictBase):
-        """Write π (detached) at ``s_t`` and ``s_{t+1}`` for the critic; return the dist at ``s_t``.
-
-        ``π(s_{t+1})`` is row t+1's policy wherever the trajectory continues, so the actor
-        only runs on the next observations at episode ends and the batch's edge.
-        """
-        with self.actor_network_params.to_module(self.actor_network):
-            dist = self.actor_network.get_dist(tensordict)
-            probs = dist.probs.detach()
-            done = get_checked(tensordict, ("next", self.tensor_keys.done), what="done flags")
-            time_dim = time_dim_of(tensordict)
-            boundary = ~continues(done, time_dim)
-            next_probs = shift_to_next(probs, time_dim).clone()
-            with torch.no_grad():
-                boundary_td = tensordict.get("next")[boundary]
-                next_probs[boundary] = self.actor_network.get_dist(boundary_td).probs
-        tensordict.set(self.tensor_keys.probs, probs)
-        tensordict.set(unravel_key(("next", self.tensor_keys.probs)), next_probs)
-        return dist
+    # -- credit assignment ---------------------------------------------------------------------
 
     def credit_gate(self, attention_weight: torch.Tensor) -> torch.Tensor:
         """``g_ij`` ``[*B, M, M]`` of ``A_i = Σ_j g_ij Â_ij`` for the loss's mode."""
@@ -298,6 +201,18 @@ class PRDLoss(LossModule):
             return torch.ones_like(w)
         return torch.eye(w.shape[-1], dtype=w.dtype, device=w.device).expand_as(w)
 
+    def agent_advantage(
+        self, pairwise_advantage: torch.Tensor, attention_weight: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``A_i = Σ_j g_ij Â_ij`` ``[*B, M, 1]`` and the gate, from ``Â`` ``[*B, M, M, 1]``."""
+        if pairwise_advantage.shape[:-1] != attention_weight.shape:
+            raise ValueError(
+                f"pairwise advantage {tuple(pairwise_advantage.shape)} and attention weights "
+                f"{tuple(attention_weight.shape)} must be [*B, M, M, 1] and [*B, M, M]"
+            )
+        gate = self.credit_gate(attention_weight)
+        return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2), gate
+
     @torch.no_grad()
     def compute_advantage(self, tensordict: TensorDictBase) -> TensorDictBase:
         """A shallow copy of ``tensordict`` with pairwise advantages, targets and attention.
@@ -306,7 +221,7 @@ class PRDLoss(LossModule):
         style) keep the advantages of the critic that was current at collection.
         """
         tensordict = tensordict.clone(False)
-        self._check_agents(tensordict)
+        self._check_inputs(tensordict)
         self._write_probs(tensordict)
         self._estimate(tensordict)
         return tensordict
@@ -315,7 +230,7 @@ class PRDLoss(LossModule):
     def attention_weight(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The current critic's ``w_ij`` ``[*B, M, M]`` on ``tensordict``'s steps (detached)."""
         tensordict = tensordict.clone(False)
-        self._check_agents(tensordict)
+        self._check_observation(tensordict)
         params = self._cached_critic_network_params_detached
         attention = getattr(self.critic_network, "attention_weight", None)
         with params.to_module(self.critic_network, preserve_module_state=False):
@@ -337,17 +252,7 @@ class PRDLoss(LossModule):
         weight = self.attention_weight(tensordict)
         return weight > (self.relevance_threshold if threshold is None else threshold)
 
-    def agent_advantage(
-        self, pairwise_advantage: torch.Tensor, attention_weight: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``A_i = Σ_j g_ij Â_ij`` ``[*B, M, 1]`` and the gate, from ``Â`` ``[*B, M, M, 1]``."""
-        if pairwise_advantage.shape[:-1] != attention_weight.shape:
-            raise ValueError(
-                f"pairwise advantage {tuple(pairwise_advantage.shape)} and attention weights "
-                f"{tuple(attention_weight.shape)} must be [*B, M, M, 1] and [*B, M, M]"
-            )
-        gate = self.credit_gate(attention_weight)
-        return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2), gate
+    # -- critic --------------------------------------------------------------------------------
 
     def _estimate(self, tensordict: TensorDictBase, value: torch.Tensor | None = None) -> None:
         """Pairwise advantages and TD(λ) targets; bootstraps from the target critic if any."""
@@ -394,11 +299,20 @@ class PRDLoss(LossModule):
         outside = (value < (low - margin).unsqueeze(-3)) | (value > (high + margin).unsqueeze(-3))
         return outside.float().mean()
 
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = tensordict.clone(False)
-        self._check_agents(tensordict)
-        dist = self._write_probs(tensordict)
+    # -- the loss's own terms ------------------------------------------------------------------
+
+    def _policy_gain(self, log_prob, advantage, tensordict):
+        if self.clip_epsilon is None:
+            return super()._policy_gain(log_prob, advantage, tensordict)
+        old_log_prob = get_checked(
+            tensordict, self.tensor_keys.sample_log_prob, what="log-probs at collection"
+        ).reshape(log_prob.shape)
+        ratio = (log_prob - old_log_prob.detach()).exp()
+        clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
+        gain = torch.minimum(ratio * advantage, clipped * advantage)
+        return gain, {"clip_fraction": (clipped != ratio).float().mean()}
+
+    def _advantage_and_critic_loss(self, tensordict, action):
         # one critic pass serves the critic loss and, detached, the advantages
         value, weight = self._critic_values(tensordict)
         if tensordict.get(self.tensor_keys.advantage, None) is None:
@@ -407,38 +321,11 @@ class PRDLoss(LossModule):
             weight = tensordict.get(self.tensor_keys.attention_weight, weight)
         pairwise_advantage = tensordict.get(self.tensor_keys.advantage)
         advantage, gate = self.agent_advantage(pairwise_advantage.detach(), weight)
-
-        action = tensordict.get(self.tensor_keys.action)
-        log_prob = dist.log_prob(action).unsqueeze(-1)  # [*B, M, 1]
-        td_out = TensorDict()
-        if self.clip_epsilon is None:
-            gain = log_prob * advantage
-        else:
-            old_log_prob = get_checked(
-                tensordict, self.tensor_keys.sample_log_prob, what="log-probs at collection"
-            ).reshape(log_prob.shape)
-            ratio = (log_prob - old_log_prob.detach()).exp()
-            clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
-            gain = torch.minimum(ratio * advantage, clipped * advantage)
-            td_out.set("clip_fraction", (clipped != ratio).float().mean())
-        entropy = dist.entropy().unsqueeze(-1)
         loss_critic, ev = self.loss_critic(tensordict, value)
-
-        td_out.set("loss_objective", -gain)
-        td_out.set("loss_entropy", -self.entropy_coeff * entropy)
-        td_out.set("loss_critic", loss_critic)
-        td_out = td_out.named_apply(
-            lambda name, value: self._reduce_loss(value, tensordict)
-            if name.startswith("loss_")
-            else value
-        )
-        td_out.set("entropy", entropy.detach().mean())
-        td_out.set("relevance_threshold", self.relevance_threshold.detach().clone())
-        td_out.set("relevant_set_size", gate.sum(-1).mean())
-        td_out.set("explained_variance", ev)
-        td_out.set(
-            "value_out_of_range",
-            self.value_out_of_range(value, tensordict.get(self.tensor_keys.value_target)),
-        )
-        return td_out
-
+        target = tensordict.get(self.tensor_keys.value_target)
+        return advantage, loss_critic, {
+            "explained_variance": ev,
+            "relevance_threshold": self.relevance_threshold.detach().clone(),
+            "relevant_set_size": gate.sum(-1).mean(),
+            "value_out_of_range": self.value_out_of_range(value, target),
+        }
