@@ -23,7 +23,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_prd.objectives.prd import PRD_MODES, PRDLoss
+from torchrl_prd.objectives.prd import credit_gate, gated_advantage, PRD_MODES, PRDLoss
 
 __all__ = [
     "GradientVarianceResult",
@@ -100,19 +100,24 @@ def _first_episode_mask(data: TensorDictBase, done_key) -> torch.Tensor:
     return (done.cumsum(-1) - done) == 0
 
 
-def per_episode_policy_gradients(loss: PRDLoss, data: TensorDictBase) -> torch.Tensor:
-    """One flattened actor gradient of ``loss_objective`` per episode, in the loss's mode.
+def per_episode_policy_gradients(
+    loss: PRDLoss, data: TensorDictBase, gate: torch.Tensor | None = None
+) -> torch.Tensor:
+    """One flattened actor gradient of ``loss_objective`` per episode, for one credit gate.
 
     Each estimate is the gradient a training update would take on that episode alone (the
     objective reduced as the loss reduces it: with ``"mean"``, over the episode's steps and
     agents); the ``loss_entropy`` and ``loss_critic`` terms are not part of it.
 
     Args:
-        loss (PRDLoss): Its current mode and ε set the credit gate.
+        loss (PRDLoss): The actor, and the gate when ``gate`` is not given.
         data (TensorDictBase): ``[E, T]`` rollouts, one episode per row. Rows are cut after their
             first ``done`` so that an auto-reset's second episode never enters an estimate. If
             ``data`` holds no pairwise advantage, it is computed (with the loss's current critic)
             first.
+        gate (torch.Tensor, optional): ``g_ij`` ``[E, T, M, M]`` of ``A_i = Σ_j g_ij Â_ij``
+            (see :func:`~torchrl_prd.objectives.credit_gate`); defaults to the loss's own gate
+            (its mode and current ε) on the attention stored with the advantage.
 
     Returns:
         torch.Tensor: ``[E, P]``, ``P`` the number of actor parameters.
@@ -121,13 +126,15 @@ def per_episode_policy_gradients(loss: PRDLoss, data: TensorDictBase) -> torch.T
         raise ValueError(f"data must be [E, T] (episodes x time), got {tuple(data.shape)}")
     if data.get(loss.tensor_keys.advantage, None) is None:
         data = loss.compute_advantage(data)
+    if gate is None:
+        gate = loss.credit_gate(data.get(loss.tensor_keys.attention_weight))
+    advantage = gated_advantage(data.get(loss.tensor_keys.advantage), gate)
     params = _actor_parameters(loss)
     lengths = _first_episode_mask(data, loss.tensor_keys.done).sum(-1).tolist()
     grads = []
     # a loop of E backward passes: simple, exact, and cheap for the paper's E = 100
     for e, length in enumerate(lengths):
-        episode = data[e, :length]
-        objective = loss(episode).get("loss_objective")
+        objective = loss.actor_loss(data[e, :length], advantage[e, :length])["loss_objective"]
         grad = torch.autograd.grad(objective, params, allow_unused=True)
         grads.append(
             torch.cat(
@@ -174,8 +181,9 @@ def policy_gradient_variance(
     so any difference in variance is due to the credit assignment (paper, Sec. V-B).
 
     Args:
-        loss (PRDLoss): Holds the actor and critic. Its ``mode`` and ``relevance_threshold`` are
-            changed during the call and restored afterwards, also on error.
+        loss (PRDLoss): Holds the actor and critic; it is not changed (each mode's gate comes
+            from :func:`~torchrl_prd.objectives.credit_gate`, with the loss's
+            ``keep_own_stream``).
         data (TensorDictBase): ``[E, T]``: ``E ≥ 2`` independent episodes, one per row (e.g. from
             :func:`collect_episodes`).
         modes (sequence of str): Modes of :data:`~torchrl_prd.objectives.PRD_MODES` to measure.
@@ -202,36 +210,29 @@ def policy_gradient_variance(
         raise ValueError(
             f"data must be [E, T] with E >= 2 episodes, got {tuple(data.shape)}"
         )
-    saved_mode, saved_threshold = loss.mode, float(loss.relevance_threshold)
-    try:
-        if relevance_threshold is not None:
-            loss.relevance_threshold = float(relevance_threshold)
-        threshold = (
-            float(loss.relevance_threshold)
-            if relevance_threshold is None
-            else float(relevance_threshold)
+    threshold = float(
+        loss.relevance_threshold if relevance_threshold is None else relevance_threshold
+    )
+    # advantages do not depend on the mode: compute them once, shared by every mode
+    data = loss.compute_advantage(data)
+    steps = _first_episode_mask(data, loss.tensor_keys.done)
+    weight = data.get(loss.tensor_keys.attention_weight)
+    results = {}
+    for mode in modes:
+        gate = credit_gate(
+            weight, mode=mode, threshold=threshold, keep_own_stream=loss.keep_own_stream
         )
-        # advantages do not depend on the mode: compute them once, shared by every mode
-        data = loss.compute_advantage(data)
-        steps = _first_episode_mask(data, loss.tensor_keys.done)
-        weight = data.get(loss.tensor_keys.attention_weight)
-        results = {}
-        for mode in modes:
-            loss.mode = mode
-            gradients = per_episode_policy_gradients(loss, data)
-            set_size = loss.credit_gate(weight).sum(-1).mean(-1)[steps].mean()
-            results[mode] = GradientVarianceResult(
-                mode=mode,
-                num_estimates=gradients.shape[0],
-                relevance_threshold=threshold,
-                relevant_set_size=set_size.item(),
-                gradients=gradients if return_gradients else None,
-                **gradient_variance_statistics(gradients),
-            )
-        return results
-    finally:
-        loss.mode = saved_mode
-        loss.relevance_threshold = saved_threshold
+        gradients = per_episode_policy_gradients(loss, data, gate)
+        set_size = gate.sum(-1).mean(-1)[steps].mean()
+        results[mode] = GradientVarianceResult(
+            mode=mode,
+            num_estimates=gradients.shape[0],
+            relevance_threshold=threshold,
+            relevant_set_size=set_size.item(),
+            gradients=gradients if return_gradients else None,
+            **gradient_variance_statistics(gradients),
+        )
+    return results
 
 
 @torch.no_grad()

@@ -3,7 +3,7 @@ from torchrl_prd.objectives.coma import COMAIndivLoss, COMALoss
 from torchrl_prd.objectives.coma_td_lambda import COMATDLambdaEstimator
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE
-from torchrl_prd.objectives.prd import PRD_MODES, PRDLoss
+from torchrl_prd.objectives.prd import credit_gate, PRD_MODES, PRDLoss
 from torchrl_prd.objectives.schedules import LinearSchedule
 
 __all__ = [
@@ -15,4 +15,5 @@ __all__ = [
     "PRDLoss",
     "PRD_MODES",
     "PairwiseGAE",
+    "credit_gate",
 ]

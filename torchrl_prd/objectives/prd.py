@@ -1,4 +1,13 @@
-"""PRD-AC and its actor-critic relatives (Freed et al. 2022, Sec. IV) as one TorchRL loss."""
+r"""PRD-AC and its actor-critic relatives (Freed et al. 2022, Sec. IV) as one TorchRL loss.
+
+Every algorithm of the paper's family is one gate :math:`g_{ij}` in agent i's advantage
+
+.. math::
+
+    A_i = \sum_j g_{ij} \hat A_{ij},
+
+see :func:`credit_gate`; :class:`PRDLoss` trains with it.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,10 +22,66 @@ from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.utils import explained_variance, get_checked
 
-__all__ = ["PRDLoss", "PRD_MODES"]
+__all__ = ["PRDLoss", "PRD_MODES", "credit_gate", "gated_advantage"]
 
 #: credit-assignment modes: which pairwise advantages ``Â_ij`` agent i's gradient keeps
 PRD_MODES = ("prd", "prd_soft", "shared", "greedy")
+
+
+def credit_gate(
+    attention_weight: torch.Tensor,
+    mode: str = "prd",
+    threshold: float | torch.Tensor = 0.01,
+    keep_own_stream: bool = False,
+) -> torch.Tensor:
+    r"""The gate :math:`g_{ij}` ``[*B, M, M]`` in :math:`A_i = \sum_j g_{ij} \hat A_{ij}`, detached.
+
+    .. math::
+
+        g_{ij} = \begin{cases}
+            \mathbb{1}[w_{ij} > \epsilon] & \text{"prd" (PRD-AC)} \\
+            w_{ij} / \max_k w_{kj} & \text{"prd\_soft"} \\
+            1 & \text{"shared" (Shared-AC)} \\
+            \mathbb{1}[i = j] & \text{"greedy" (Greedy-AC)}
+        \end{cases}
+
+    ``"prd_soft"`` rescales the attention per reward stream so that the most-attended agent
+    gets full credit: uniform attention gives Shared-AC, one-hot attention the hard relevant
+    set.
+
+    Args:
+        attention_weight (torch.Tensor): ``[*B, M, M]``, ``[..., i, j] = w_ij``.
+        mode (str): one of :data:`PRD_MODES`. Defaults to ``"prd"``.
+        threshold (float or torch.Tensor): ε of ``"prd"``. Defaults to 0.01.
+        keep_own_stream (bool): in the PRD modes, ``g_ii = 1`` whatever agent i's
+            self-attention. Defaults to ``False`` (the paper).
+    """
+    if mode not in PRD_MODES:
+        raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
+    w = attention_weight.detach()
+    if mode == "shared":
+        return torch.ones_like(w)
+    eye = torch.eye(w.shape[-1], dtype=torch.bool, device=w.device)
+    if mode == "greedy":
+        return eye.to(w.dtype).expand_as(w)
+    if mode == "prd":
+        gate = (w > threshold).to(w.dtype)
+    else:
+        gate = w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+    return gate.masked_fill(eye, 1.0) if keep_own_stream else gate
+
+
+def gated_advantage(pairwise_advantage: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """Agent advantages ``A_i = Σ_j g_ij Â_ij`` ``[*B, M, 1]``.
+
+    ``pairwise_advantage`` is ``Â`` ``[*B, M, M, 1]``, ``gate`` is ``g`` ``[*B, M, M]``.
+    """
+    if pairwise_advantage.shape[:-1] != gate.shape or pairwise_advantage.shape[-1] != 1:
+        raise ValueError(
+            f"pairwise advantage {tuple(pairwise_advantage.shape)} and credit gate / attention "
+            f"weights {tuple(gate.shape)} must be [*B, M, M, 1] and [*B, M, M]"
+        )
+    return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2)
 
 
 class PRDLoss(CreditAssignmentLoss):
@@ -34,7 +99,7 @@ class PRDLoss(CreditAssignmentLoss):
     :math:`\hat A_{ij}` is the GAE of agent j's reward against the baseline :math:`V_{ij}`
     (not conditioned on :math:`a_i`), both from a :class:`~torchrl_prd.PRDCritic`. The critic
     regresses :math:`V_{ij}` on TD(λ) targets with a Huber loss. ``mode`` selects the gate
-    :math:`g_{ij}` in :math:`A_i = \sum_j g_{ij} \hat A_{ij}` (:meth:`credit_gate`):
+    :math:`g_{ij}` in :math:`A_i = \sum_j g_{ij} \hat A_{ij}` (:func:`credit_gate`):
 
     - ``"prd"``: :math:`\mathbb{1}[w_{ij} > \epsilon]` (PRD-AC; ε is
       :attr:`relevance_threshold`);
@@ -186,32 +251,20 @@ class PRDLoss(CreditAssignmentLoss):
     # -- credit assignment ---------------------------------------------------------------------
 
     def credit_gate(self, attention_weight: torch.Tensor) -> torch.Tensor:
-        """``g_ij`` ``[*B, M, M]`` of ``A_i = Σ_j g_ij Â_ij`` for the loss's mode."""
-        w = attention_weight.detach()
-        if self.mode in ("prd", "prd_soft"):
-            if self.mode == "prd":
-                gate = (w > self.relevance_threshold).to(w.dtype)
-            else:
-                gate = w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
-            if self.keep_own_stream:
-                eye = torch.eye(w.shape[-1], dtype=torch.bool, device=w.device)
-                gate = gate.masked_fill(eye, 1.0)
-            return gate
-        if self.mode == "shared":
-            return torch.ones_like(w)
-        return torch.eye(w.shape[-1], dtype=w.dtype, device=w.device).expand_as(w)
+        """:func:`credit_gate` ``g_ij`` ``[*B, M, M]`` with this loss's mode, ε and options."""
+        return credit_gate(
+            attention_weight,
+            mode=self.mode,
+            threshold=self.relevance_threshold,
+            keep_own_stream=self.keep_own_stream,
+        )
 
     def agent_advantage(
         self, pairwise_advantage: torch.Tensor, attention_weight: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``A_i = Σ_j g_ij Â_ij`` ``[*B, M, 1]`` and the gate, from ``Â`` ``[*B, M, M, 1]``."""
-        if pairwise_advantage.shape[:-1] != attention_weight.shape:
-            raise ValueError(
-                f"pairwise advantage {tuple(pairwise_advantage.shape)} and attention weights "
-                f"{tuple(attention_weight.shape)} must be [*B, M, M, 1] and [*B, M, M]"
-            )
         gate = self.credit_gate(attention_weight)
-        return (gate.unsqueeze(-1) * pairwise_advantage).sum(-2), gate
+        return gated_advantage(pairwise_advantage, gate), gate
 
     @torch.no_grad()
     def compute_advantage(self, tensordict: TensorDictBase) -> TensorDictBase:

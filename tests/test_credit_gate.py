@@ -1,0 +1,77 @@
+"""credit_gate as a pure function: the paper's gates, and the analysis that asks for them."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import make_actor, make_batch, PerAgentLogits, stub_critic
+
+from torchrl_prd import PRDLoss
+from torchrl_prd.analysis import policy_gradient_variance
+from torchrl_prd.objectives import credit_gate
+
+M, A = 3, 5
+# asymmetric, columns sum to 1: w[0, 1] and w[2, 0] fall below ε = 0.01
+W = torch.tensor([[0.70, 0.004, 0.60], [0.296, 0.50, 0.395], [0.004, 0.496, 0.005]])
+
+
+@pytest.mark.parametrize(
+    "mode,expected",
+    [
+        ("prd", (W > 0.01).float()),
+        ("prd_soft", W / W.amax(0, keepdim=True)),
+        ("shared", torch.ones(M, M)),
+        ("greedy", torch.eye(M)),
+    ],
+)
+def test_gates_of_the_paper_family(mode, expected):
+    weight = W.expand(2, 4, M, M)
+    gate = credit_gate(weight, mode=mode, threshold=0.01)
+    torch.testing.assert_close(gate, expected.expand_as(weight))
+
+
+def test_threshold_and_own_stream_options():
+    assert torch.equal(credit_gate(W, threshold=0.45), (W > 0.45).float())
+    kept = credit_gate(W, mode="prd", threshold=0.45, keep_own_stream=True)
+    assert torch.equal(kept.diagonal(), torch.ones(M))
+    off = ~torch.eye(M, dtype=torch.bool)
+    assert torch.equal(kept[off], (W > 0.45).float()[off])
+    # the option only concerns the PRD modes
+    assert torch.equal(credit_gate(W, mode="greedy", keep_own_stream=True), torch.eye(M))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        credit_gate(W, mode="coma")
+
+
+def test_the_loss_gates_with_the_function():
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), mode="prd_soft",
+                   keep_own_stream=True)
+    expected = credit_gate(W, mode="prd_soft", threshold=0.01, keep_own_stream=True)
+    assert torch.equal(loss.credit_gate(W), expected)
+
+
+class ReadOnlyModeLoss(PRDLoss):
+    """A PRDLoss whose mode and ε cannot change once built."""
+
+    def __setattr__(self, name, value):
+        if name in ("mode", "relevance_threshold") and "_built" in self.__dict__:
+            raise AssertionError(f"{name} was written")
+        super().__setattr__(name, value)
+
+
+def test_gradient_variance_asks_for_gates_instead_of_changing_the_loss():
+    def build(cls):
+        torch.manual_seed(0)
+        loss = cls(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), mode="greedy")
+        loss.make_value_estimator(gamma=0.9, lmbda=0.7, critic_lmbda=0.5)
+        return loss
+
+    frozen = build(ReadOnlyModeLoss)
+    frozen._built = True
+    td = make_batch((4, 5), M, 4, A, seed=1)
+    kwargs = dict(modes=("prd", "shared", "prd_soft"), relevance_threshold=0.3,
+                  return_gradients=True)
+    results = policy_gradient_variance(frozen, td, **kwargs)
+    reference = policy_gradient_variance(build(PRDLoss), td, **kwargs)
+    for mode, result in results.items():
+        torch.testing.assert_close(result.gradients, reference[mode].gradients)
+        assert result.relevance_threshold == pytest.approx(0.3)
+    assert frozen.mode == "greedy" and frozen.relevance_threshold.item() == pytest.approx(0.01)
