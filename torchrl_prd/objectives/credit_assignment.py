@@ -12,7 +12,7 @@ counterfactual baseline). :class:`CreditAssignmentLoss` owns everything else, on
 
 - the options every loss takes and their checks (``entropy_coeff``, ``critic_coeff``,
   ``loss_critic_type``, ``group``, ``reduction``; ``gamma=`` in a constructor raises);
-- input validation before anything runs: missing keys, agent count, action format, reward
+- input validation before any network runs: missing keys, agent count, action format, reward
   shape, NaN or infinite observations and rewards (each named with its key and index);
 - the policy's probabilities at ``s_t`` and ``s_{t+1}``, written (detached) under ``probs``
   for the critic and the value estimator;
@@ -263,11 +263,11 @@ class CreditAssignmentLoss(LossModule):
         return n_agents
 
     def _check_inputs(self, tensordict: TensorDictBase) -> None:
-        """Named errors for missing, misshaped or non-finite inputs, before anything runs.
+        """Named errors for missing, misshaped or non-finite inputs, before any network runs.
 
-        The networks' inputs and the observations are required at both steps (the actor and
-        critic run on ``"next"`` to bootstrap); the critic's other next-step inputs are
-        checked where present. One ``isfinite`` pass per tensor.
+        The networks' inputs, the observations and the rewards are required; under ``"next"``
+        the actor's inputs and the observations too (the actor runs there at episode ends),
+        the critic's other inputs are checked where present. One ``isfinite`` pass per tensor.
         """
         keys = self.tensor_keys
         n_agents = self._check_observation(tensordict)
