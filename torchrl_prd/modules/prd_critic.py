@@ -87,7 +87,6 @@ class PRDCriticNet(nn.Module):
         qk_norm: bool = True,
         center_queries: bool = True,
         normalizer: str = "softmax",
-        null_logit_init: float = 0.0,
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -120,7 +119,7 @@ class PRDCriticNet(nn.Module):
             # offset; its weight is the part of stream j that no agent's state explains
             self.null_key = nn.Parameter(torch.zeros(embed_dim))
             self.null_value = nn.Parameter(torch.zeros(embed_dim))
-            self.null_logit = nn.Parameter(torch.tensor(float(null_logit_init)))
+            self.null_logit = nn.Parameter(torch.zeros(()))
         else:
             self.null_key = self.null_value = self.null_logit = None
         if hidden_dim is None:
@@ -347,7 +346,6 @@ class PRDCritic(TensorDictModule):
         qk_norm: bool = True,
         center_queries: bool = True,
         normalizer: str = "softmax",
-        null_logit_init: float = 0.0,
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -362,7 +360,6 @@ class PRDCritic(TensorDictModule):
             qk_norm=qk_norm,
             center_queries=center_queries,
             normalizer=normalizer,
-            null_logit_init=null_logit_init,
         )
         super().__init__(
             net,

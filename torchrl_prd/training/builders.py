@@ -75,7 +75,6 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             qk_norm=cfg.model.prd_critic.get("qk_norm", False),
             center_queries=cfg.model.prd_critic.get("center_queries", False),
             normalizer=cfg.model.prd_critic.get("normalizer", "softmax"),
-            null_logit_init=cfg.model.prd_critic.get("null_logit_init", 0.0),
         )
         loss = PRDLoss(
             actor,
