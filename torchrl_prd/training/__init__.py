@@ -19,10 +19,12 @@ from torchrl_prd.training.checkpoint import (
 )
 from torchrl_prd.training.config import ConfigError, validate_config
 from torchrl_prd.training.metrics import (
+    attention_recovery,
     episode_metrics,
     evaluate,
     flat_hparams,
     relevance_metrics,
+    relevant_set_precision_recall,
 )
 from torchrl_prd.training.update import (
     fit_critic,
@@ -33,6 +35,7 @@ from torchrl_prd.training.update import (
 )
 
 __all__ = [
+    "attention_recovery",
     "ConfigError",
     "critic_minibatches",
     "NonFiniteLossError",
@@ -52,6 +55,7 @@ __all__ = [
     "make_threshold_schedule",
     "optimise",
     "relevance_metrics",
+    "relevant_set_precision_recall",
     "rng_state",
     "save_checkpoint",
     "set_rng_state",
