@@ -35,18 +35,11 @@ from omegaconf import DictConfig
 from torchrl_prd.envs import influence_graph, task_info_keys, TASKS
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
-    critic_minibatches,
+    build,
     episode_metrics,
     frames_per_batch,
-    make_actor,
-    make_collector,
-    make_loss,
-    make_optimizers,
-    make_target_updater,
-    make_task_env,
-    make_threshold_schedule,
     relevance_metrics,
-    update,
+    TrainingRun,
     validate_config,
 )
 
@@ -87,46 +80,35 @@ def compose_config(
         overrides.append(f"task.n_agents={n_agents}")
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="prd_ac", overrides=overrides)
-    validate_config(cfg)
-    return cfg
+    return validate_config(cfg)
 
 
 def measure(cfg: DictConfig, *, profile: bool) -> dict[str, float]:
     """Run ``cfg.collector.iterations`` iterations; rate and seconds per iteration after warm-up."""
-    torch.manual_seed(cfg.seed)
-    env = make_task_env(cfg, num_envs=1, seed=cfg.seed + 10_000)
-    influence = influence_graph(env)
+    run = build(cfg)  # what the training example builds
+    influence = influence_graph(run.env)
     info_keys = task_info_keys(cfg.task.name)
-    actor = make_actor(cfg, env)
-    loss = make_loss(cfg, env, actor)
-    actor_optim, critic_optim = make_optimizers(loss, cfg.optim.actor_lr, cfg.optim.critic_lr)
-    threshold = make_threshold_schedule(cfg, loss)
-    target_updater = make_target_updater(cfg, loss)
-    collector = make_collector(cfg, actor, iterations=cfg.collector.iterations, seed=cfg.seed)
 
     times = {"collect": [], "update": [], "metrics": []}
     frames = []
-    batches = iter(collector)
+    batches = iter(run.collector)
     data = None
     for _ in range(cfg.collector.iterations):
         start = time.perf_counter()
         data = next(batches)
         collected = time.perf_counter()
-        update(loss, data, actor_optim, critic_optim,
-               max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
-               critic_minibatches=critic_minibatches(cfg),
-               target_updater=target_updater, threshold=threshold)
-        collector.update_policy_weights_()
+        run.update(data)
+        run.collector.update_policy_weights_()
         updated = time.perf_counter()
         episode_metrics(data, info_keys, prefix="train")
-        if isinstance(loss, PRDLoss):
-            relevance_metrics(loss, data, influence)
+        if isinstance(run.loss, PRDLoss):
+            relevance_metrics(run.loss, data, influence)
         done = time.perf_counter()
         times["collect"].append(collected - start)
         times["update"].append(updated - collected)
         times["metrics"].append(done - updated)
         frames.append(data.numel())
-    collector.shutdown()
+    run.collector.shutdown()
 
     # the first iteration pays for lazy initialisation and allocator warm-up
     per_iter = {name: sum(t[1:]) / len(t[1:]) for name, t in times.items()}
@@ -134,12 +116,14 @@ def measure(cfg: DictConfig, *, profile: bool) -> dict[str, float]:
     result = {"steps_per_s": sum(frames[1:]) / total, **per_iter}
     result["collect_steps_per_s"] = frames[-1] / per_iter["collect"]
     if profile:
-        profile_update(loss, data, actor_optim, critic_optim, cfg, influence)
+        profile_update(run, data, influence)
     return result
 
 
-def profile_update(loss, data, actor_optim, critic_optim, cfg: DictConfig, influence) -> None:
+def profile_update(run: TrainingRun, data, influence) -> None:
     """Seconds of each part of one update on ``data``, then torch's top operators."""
+    loss, cfg = run.loss, run.cfg
+
     def timed(fn):
         start = time.perf_counter()
         out = fn()
@@ -158,7 +142,7 @@ def profile_update(loss, data, actor_optim, critic_optim, cfg: DictConfig, influ
             (torch.nn.utils.clip_grad_norm_(
                 [p for g in o.param_groups for p in g["params"]], cfg.optim.max_grad_norm),
              o.step(), o.zero_grad(set_to_none=True))
-            for o in (actor_optim, critic_optim)
+            for o in (run.actor_optim, run.critic_optim)
         ]
     )
     if isinstance(loss, PRDLoss):

@@ -1,26 +1,27 @@
 # PRD-AC and its baselines (Freed et al., RA-L 2022). `python examples/prd_ac.py` trains the
 # small embedded task below; `+task=<name>` picks a paper task (conf/task/), `algorithm=<name>`
 # a baseline or ablation (conf/algorithm/). Paper hyperparameters are the defaults.
+# Each section is read by one builder of torchrl_prd.training (named beside it).
 defaults:
+  - _self_                # first: the algorithm and task files below override these values
   - algorithm: prd_ac
   - logger: csv
-  - _self_
 
 seed: 0
 device: cpu
 
-task:                     # embedded default: 4 paired agents, short episodes
+task:                     # the environment (make_task_env); embedded default: 4 paired agents
   name: paired_agents
   n_agents: 4
   max_steps: 25           # time limit (a truncation: values bootstrap)
   kwargs: {}              # extra scenario arguments (e.g. n_teams)
 
-collector:
+collector:                # make_collector
   num_envs: 32            # vectorised VMAS envs = episodes per iteration
   num_workers: 1          # > 1 switches to MultiSyncCollector (one process per worker)
   iterations: 300         # one update per collected batch
 
-model:
+model:                    # the networks (make_actor, make_loss's critic)
   actor_cells: [128, 128]
   prd_critic:
     embed_dim: 128        # embeddings, keys, queries and values (paper: 128)
@@ -31,16 +32,19 @@ model:
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
 
-optim:
+algorithm:                # the loss, its value estimator and target critic: what every algorithm
+  gamma: 0.99             # shares; conf/algorithm/<name>.yaml adds its own keys (make_loss)
+  critic_lambda: 0.8      # λ of the critic's TD(λ) targets
+  entropy_coeff: 1.0e-3
+  critic_coeff: 1.0
+  epochs: 1               # optimisation passes over each collected batch
+  target_update_tau: null # a float: bootstrap from a target critic, soft-updated by it per critic step
+
+optim:                    # the optimisers and the per-batch update (make_optimizers, update)
   actor_lr: 1.0e-3
   critic_lr: 1.0e-2
   max_grad_norm: 0.5
   critic_minibatch_episodes: 2  # critic-only steps on minibatches of N episodes (0: none); paper: 1 step/episode
-
-loss:
-  gamma: 0.99
-  entropy_coeff: 1.0e-3
-  critic_coeff: 1.0
 
 eval:
   interval: 20            # deterministic evaluation every N iterations (0: never)
@@ -50,12 +54,12 @@ checkpoint:
   interval: 50            # every N iterations (0: only at the end)
   dir: checkpoints
 
-resume: null              # path to a checkpoint to continue from
+resume: null              # a checkpoint (or run directory) to continue, in its own run directory
 progress_bar: true
 
 hydra:
-  run:
-    dir: outputs/${task.name}/${algorithm.name}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}
+  run:                    # a resumed run continues in the directory it was started in
+    dir: ${resumed_run_dir_or:outputs/${task.name}/${algorithm.name}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${task.name}/${algorithm.name}/seed${seed}

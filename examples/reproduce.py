@@ -49,6 +49,8 @@ FIG2_ALGORITHMS = "prd_ac,shared_ac,greedy_ac,coma"
 FIG3_EXTRA = "shared_ac_mc,global_gae,coma_indiv"
 FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30")
 RELEVANCE_METRICS = ("precision", "recall", "influencer_mass", "top1_accuracy", "set_size")
+# algorithms outside the PRD family: no ε schedule to rescale (conf/algorithm/coma*.yaml)
+WITHOUT_THRESHOLD = {"coma", "coma_indiv"}
 
 
 def task_size(task: str, scale: dict) -> list[str]:
@@ -59,14 +61,29 @@ def task_size(task: str, scale: dict) -> list[str]:
     return []
 
 
+def train_commands(task: str, algorithms: str, scale: dict, sweep_dir: Path, *extra: str):
+    """Multiruns of ``algorithms`` (comma-separated) on ``task``: one for the PRD family with
+    its ε schedule at this scale, one for the algorithms without an ε."""
+    names = algorithms.split(",")
+    families = [
+        ([a for a in names if a not in WITHOUT_THRESHOLD],
+         [f"algorithm.relevance_threshold.episodes={scale['eps_episodes']}"]),
+        ([a for a in names if a in WITHOUT_THRESHOLD], []),
+    ]
+    return [
+        train_command(task, ",".join(group), scale, sweep_dir, *options, *extra)
+        for group, options in families if group
+    ]
+
+
 def train_command(task: str, algorithms: str, scale: dict, sweep_dir: Path, *extra: str):
     checkpoints = max(scale["iterations"] // 6, 1)  # six points for Fig. 4
     return [
         sys.executable, str(EXAMPLES / "prd_ac.py"), "-m", f"+task={task}",
         *task_size(task, scale), f"algorithm={algorithms}", f"seed={scale['seeds']}",
         f"collector.iterations={scale['iterations']}", f"collector.num_envs={scale['envs']}",
-        f"algorithm.relevance_threshold.episodes={scale['eps_episodes']}",
-        f"checkpoint.interval={checkpoints}", "progress_bar=false", f"hydra.sweep.dir={sweep_dir}", *extra,
+        f"checkpoint.interval={checkpoints}", "progress_bar=false", f"hydra.sweep.dir={sweep_dir}",
+        *extra,
     ]
 
 
@@ -78,17 +95,17 @@ def commands(figure: str, scale: dict, out: Path, tasks: list[str] | None = None
              algorithms: str | None = None) -> list[list[str]]:
     fig2 = out / "fig2"
     if figure == "fig2":
-        runs = [train_command(task, algorithms or FIG2_ALGORITHMS, scale, fig2)
-                for task in tasks or FIG2_TASKS]
+        runs = [command for task in tasks or FIG2_TASKS
+                for command in train_commands(task, algorithms or FIG2_ALGORITHMS, scale, fig2)]
         return runs + [plot_command(str(fig2), "--out", str(fig2 / "fig2.png"),
                                     "--csv", str(fig2 / "fig2_summary.csv"), "--smooth", "5")]
     if figure == "fig3":
         fig3 = out / "fig3"
         paired = [f"task.n_agents={scale['paired']}"]
-        runs = [train_command("paired_agents", algorithms or FIG3_EXTRA, scale, fig3)]
+        runs = train_commands("paired_agents", algorithms or FIG3_EXTRA, scale, fig3)
         if scale["paired"] != 8:  # fig2's paired runs have another size: run the rest too
-            runs = [train_command("paired_agents", f"prd_ac,shared_ac,coma,{FIG3_EXTRA}",
-                                  {**scale, "paired": 8}, fig3)]
+            runs = train_commands("paired_agents", f"prd_ac,shared_ac,coma,{FIG3_EXTRA}",
+                                  {**scale, "paired": 8}, fig3)
             paired = []
         reused = [str(fig2 / "paired_agents" / name) for name in ("prd_ac", "shared_ac", "coma")]
         return runs + [plot_command(str(fig3), *(reused if paired else []),
@@ -107,7 +124,7 @@ def commands(figure: str, scale: dict, out: Path, tasks: list[str] | None = None
     if figure == "paired30":
         runs = out / "paired30"
         return [
-            train_command("paired_agents", algorithms or "prd_ac,shared_ac", scale, runs),
+            *train_commands("paired_agents", algorithms or "prd_ac,shared_ac", scale, runs),
             plot_command(str(runs), "--out", str(runs / "reward.png"),
                          "--csv", str(runs / "reward_summary.csv"), "--smooth", "5"),
             variance_command(runs / "paired_agents" / "shared_ac" / "seed0", runs / "fig4"),

@@ -1,12 +1,20 @@
 """Shared fixtures: tiny actors, stub critics and hand-built batches for the loss tests."""
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor
+
+# the example scripts the tests start as subprocesses import this checkout's package, not an
+# installed copy of another one
+ROOT = Path(__file__).resolve().parents[1]
+os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
 
 
 class PerAgentLogits(nn.Module):

@@ -93,7 +93,7 @@ def test_bad_config_stops_before_training_naming_the_option(tmp_path):
         ("task.max_steps=2.5", "task.max_steps must be an integer"),
         ("algorithm.relevance_threshold.start=-0.1", "relevance_threshold.start=-0.1"),
         ("algorithm.mode=prd_hard", "algorithm.mode='prd_hard' must be one of"),
-        ("loss.gamma=1.5", "loss.gamma=1.5 must lie in [0, 1]"),
+        ("algorithm.gamma=1.5", "algorithm.gamma=1.5 must lie in [0, 1]"),
         ("optim.actor_lr=0", "optim.actor_lr=0 must be > 0"),
         ("optim.critic_minibatch_episodes=-1",
          "optim.critic_minibatch_episodes must be an integer >= 0"),
@@ -170,7 +170,7 @@ def test_same_seed_same_metrics(train, tmp_path, monkeypatch):
 def test_nan_loss_stops_with_a_checkpoint_naming_the_term(train, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(FloatingPointError, match="loss_critic is not finite at iteration 1"):
-        train(tiny_config("loss.critic_coeff=nan"))
+        train(tiny_config("algorithm.critic_coeff=nan"))
     state = load_checkpoint(tmp_path / "checkpoints" / "nan_iteration1.pt")
     assert state["iteration"] == 1
     assert math.isnan(state["loss"]["critic_coeff"].item())

@@ -12,18 +12,25 @@ checkpoints (``examples/grad_variance.py`` is its command line).
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_prd.objectives.prd import PRD_MODES, PRDLoss
+from torchrl_prd.training import (
+    load_checkpoint,
+    make_task_env,
+    restore,
+    run_checkpoints,
+    upgrade_config,
+)
+from torchrl_prd.training.checkpoint import RUN_CONFIG
 
 __all__ = [
     "GradientVarianceResult",
@@ -265,32 +272,6 @@ def collect_episodes(
             return env.rollout(max_steps, policy, break_when_any_done=False)
 
 
-_CHECKPOINT = re.compile(r"iteration(\d+)\.pt")
-
-
-def run_checkpoints(run_dir: str | Path, cfg: DictConfig | None = None) -> list[Path]:
-    """A training run's checkpoints ``iteration<N>.pt``, by iteration, plus ``last.pt`` if newer.
-
-    The checkpoint folder is ``cfg.checkpoint.dir`` (relative to ``run_dir``, as Hydra runs
-    with ``chdir``), ``run_dir/checkpoints`` by default.
-    """
-    run_dir = Path(run_dir)
-    folder = Path(cfg.checkpoint.dir) if cfg is not None else Path("checkpoints")
-    folder = folder if folder.is_absolute() else run_dir / folder
-    found = sorted(
-        (int(m.group(1)), path)
-        for path in folder.glob("iteration*.pt")
-        if (m := _CHECKPOINT.fullmatch(path.name))
-    )
-    paths = [path for _, path in found]
-    last = folder / "last.pt"
-    if last.is_file():
-        last_iteration = torch.load(last, weights_only=True)["iteration"]
-        if not found or last_iteration > found[-1][0]:
-            paths.append(last)
-    return paths
-
-
 def checkpoint_gradient_variance(
     run_dir: str | Path,
     *,
@@ -303,10 +284,10 @@ def checkpoint_gradient_variance(
 ) -> list[CheckpointGradientVariance]:
     """Fig. 4's measurement: gradient variance per mode at each checkpoint of one run.
 
-    For each checkpoint, the actor and critic parameters are loaded into a
-    :class:`~torchrl_prd.PRDLoss` built from the run's ``.hydra/config.yaml`` (with the
-    training builders), ``episodes`` independent episodes are collected with that
-    checkpoint's actor, and :func:`policy_gradient_variance` is measured on them.
+    The run is restored once (:func:`~torchrl_prd.training.restore`, from its config); for
+    each checkpoint its actor and critic parameters are loaded, ``episodes`` independent
+    episodes are collected with that checkpoint's actor, and :func:`policy_gradient_variance`
+    is measured on them.
 
     Args:
         run_dir (str or Path): A run of ``examples/prd_ac.py`` with a PRD-family loss (the paper:
@@ -325,14 +306,11 @@ def checkpoint_gradient_variance(
     Returns:
         list[CheckpointGradientVariance]
     """
-    # imported here: training pulls in collectors and loggers the core analysis does not need
-    from torchrl_prd.training import load_checkpoint, make_actor, make_loss, make_task_env
-
     run_dir = Path(run_dir)
-    config = run_dir / ".hydra" / "config.yaml"
+    config = run_dir / RUN_CONFIG
     if not config.is_file():
         raise FileNotFoundError(f"{str(run_dir)!r} is not a training run: no {config}")
-    cfg = OmegaConf.load(config)
+    cfg = upgrade_config(OmegaConf.load(config))
     if cfg.algorithm.loss != "prd":
         raise ValueError(
             f"the run trained algorithm.loss={cfg.algorithm.loss!r}; the gradient variance "
@@ -343,16 +321,14 @@ def checkpoint_gradient_variance(
     )
     if not paths:
         raise FileNotFoundError(f"no checkpoints found in run {str(run_dir)!r}")
-
-    env = make_task_env(cfg, num_envs=episodes, seed=seed)
-    actor = make_actor(cfg, env)
-    loss = make_loss(cfg, env, actor)
+    run = restore(paths[0])  # built from the run's config, loaded per checkpoint below
+    env = make_task_env(run.cfg, num_envs=episodes, seed=seed)
     out = []
     for path in paths:
         state = load_checkpoint(path)
-        loss.load_state_dict(state["loss"])
-        data = collect_episodes(env, actor, cfg.task.max_steps, seed=seed)
-        results = policy_gradient_variance(loss, data, modes, relevance_threshold)
+        run.load_state_dict(state, strict=False)
+        data = collect_episodes(env, run.actor, run.cfg.task.max_steps, seed=seed)
+        results = policy_gradient_variance(run.loss, data, modes, relevance_threshold)
         out.append(
             CheckpointGradientVariance(
                 iteration=int(state["iteration"]),

@@ -20,6 +20,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_prd.envs import influence_graph
+from torchrl_prd.training import make_task_env, restore, upgrade_config
+
 __all__ = [
     "Run",
     "Curve",
@@ -62,11 +65,12 @@ class Run:
 
     @classmethod
     def load(cls, path: str | Path) -> Run:
-        """The run in directory ``path`` (which must hold ``.hydra/config.yaml``)."""
+        """The run in directory ``path`` (which must hold ``.hydra/config.yaml``); a run saved
+        by an earlier version has its config read in today's layout."""
         path = Path(path)
         if not (path / CONFIG_FILE).is_file():
             raise FileNotFoundError(f"{path} is not a run directory: no {CONFIG_FILE} in it")
-        cfg = OmegaConf.load(path / CONFIG_FILE)
+        cfg = upgrade_config(OmegaConf.load(path / CONFIG_FILE))
         return cls(
             path, str(cfg.task.name), int(cfg.task.n_agents), str(cfg.algorithm.name),
             int(cfg.seed), cfg,
@@ -256,10 +260,10 @@ def attention_weights(
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
     """A PRD run's learned attention ``w_ij`` averaged over a fresh batch, and the true graph.
 
-    Rebuilds the env, actor and loss from the run's config with the training builders, loads
-    ``checkpoint`` (default ``<run>/checkpoints/last.pt``), rolls the actor out (sampling, as in
-    training) in ``num_envs`` envs for ``steps`` steps (default: one episode), and averages the
-    critic's ``("agents", "attention_weight")`` over envs and steps.
+    Restores the run (:func:`~torchrl_prd.training.restore`) from ``checkpoint`` (default: the
+    run's latest, ``last.pt``), rolls the actor out (sampling, as in training) in ``num_envs``
+    envs for ``steps`` steps (default: one episode), and averages the critic's
+    ``("agents", "attention_weight")`` over envs and steps.
 
     Returns
     -------
@@ -276,27 +280,19 @@ def attention_weights(
     NoAttentionError
         For runs whose loss has no attention critic (COMA and its variants).
     """
-    # imported here so that reading curves does not pull in the envs and builders
-    from torchrl_prd.envs import influence_graph
-    from torchrl_prd.training import load_checkpoint, make_actor, make_loss, make_task_env
-
     run = run if isinstance(run, Run) else Run.load(run)
-    cfg = run.config.copy()
-    if cfg.algorithm.loss != "prd":
+    loss_kind = run.config.algorithm.loss
+    if loss_kind != "prd":
         raise NoAttentionError(
-            f"{run.path}: algorithm {run.algorithm!r} (loss {cfg.algorithm.loss!r}) has no "
+            f"{run.path}: algorithm {run.algorithm!r} (loss {loss_kind!r}) has no "
             "attention critic; attention weights exist only for PRD losses (prd_ac, shared_ac, "
             "greedy_ac, shared_ac_mc, global_gae, prd_soft_ac, prd_ppo)"
         )
-    if device is not None:
-        cfg.device = device
-    state = load_checkpoint(checkpoint or run.path / "checkpoints" / "last.pt")
+    restored = restore(checkpoint or run.path, device=device)
+    loss, cfg = restored.loss, restored.cfg
     env = make_task_env(cfg, num_envs=num_envs, seed=seed)
-    actor = make_actor(cfg, env)
-    loss = make_loss(cfg, env, actor)
-    loss.load_state_dict(state["loss"])
     with set_exploration_type(ExplorationType.RANDOM):
-        data = env.rollout(steps or cfg.task.max_steps, actor, break_when_any_done=False)
+        data = env.rollout(steps or cfg.task.max_steps, restored.actor, break_when_any_done=False)
     # the value estimator runs the critic on every step and leaves w_ij in the batch
     weight = loss.compute_advantage(data).get(loss.tensor_keys.attention_weight)
     n_agents = weight.shape[-1]

@@ -1,4 +1,5 @@
-"""Training plumbing shared by the examples: builders, update step, metrics, checkpoints."""
+"""Training plumbing shared by the examples: one way to build and restore a run
+(:func:`build`, :func:`restore`), its config, update step, metrics, logs and checkpoints."""
 from torchrl_prd.training.builders import (
     critic_minibatches,
     env_dims,
@@ -12,12 +13,23 @@ from torchrl_prd.training.builders import (
     start_batch,
 )
 from torchrl_prd.training.checkpoint import (
+    CheckpointError,
+    find_checkpoint,
     load_checkpoint,
     rng_state,
+    run_checkpoints,
+    run_dir_of,
     save_checkpoint,
     set_rng_state,
 )
-from torchrl_prd.training.config import ConfigError, validate_config
+from torchrl_prd.training.config import (
+    check_resume,
+    ConfigError,
+    TrainingConfig,
+    upgrade_config,
+    validate_config,
+)
+from torchrl_prd.training.logs import make_logger
 from torchrl_prd.training.metrics import (
     attention_recovery,
     episode_metrics,
@@ -26,6 +38,7 @@ from torchrl_prd.training.metrics import (
     relevance_metrics,
     relevant_set_precision_recall,
 )
+from torchrl_prd.training.run import build, restore, stored_config, TrainingRun
 from torchrl_prd.training.update import (
     fit_critic,
     make_optimizers,
@@ -36,30 +49,42 @@ from torchrl_prd.training.update import (
 
 __all__ = [
     "attention_recovery",
+    "build",
+    "check_resume",
+    "CheckpointError",
     "ConfigError",
     "critic_minibatches",
-    "NonFiniteLossError",
     "env_dims",
     "episode_metrics",
-    "fit_critic",
     "evaluate",
+    "find_checkpoint",
+    "fit_critic",
     "flat_hparams",
     "frames_per_batch",
     "load_checkpoint",
     "make_actor",
     "make_collector",
+    "make_logger",
     "make_loss",
     "make_optimizers",
     "make_target_updater",
     "make_task_env",
     "make_threshold_schedule",
+    "NonFiniteLossError",
     "optimise",
     "relevance_metrics",
     "relevant_set_precision_recall",
+    "restore",
     "rng_state",
+    "run_checkpoints",
+    "run_dir_of",
     "save_checkpoint",
     "set_rng_state",
     "start_batch",
+    "stored_config",
+    "TrainingConfig",
+    "TrainingRun",
     "update",
+    "upgrade_config",
     "validate_config",
 ]

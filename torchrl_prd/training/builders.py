@@ -61,7 +61,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
     algo = cfg.algorithm
     n_agents, obs_dim, n_actions = env_dims(env)
     common: dict[str, Any] = dict(
-        entropy_coeff=cfg.loss.entropy_coeff, critic_coeff=cfg.loss.critic_coeff
+        entropy_coeff=algo.entropy_coeff, critic_coeff=algo.critic_coeff
     )
     if algo.loss == "prd":
         critic = PRDCritic(
@@ -70,24 +70,24 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             n_actions=n_actions,
             embed_dim=cfg.model.prd_critic.embed_dim,
             hidden_dim=cfg.model.prd_critic.hidden_dim,
-            # .get: a run saved before an option existed was trained without it
-            null_attention=cfg.model.prd_critic.get("null_attention", False),
-            qk_norm=cfg.model.prd_critic.get("qk_norm", False),
-            center_queries=cfg.model.prd_critic.get("center_queries", False),
+            null_attention=cfg.model.prd_critic.null_attention,
+            qk_norm=cfg.model.prd_critic.qk_norm,
+            center_queries=cfg.model.prd_critic.center_queries,
         )
         loss = PRDLoss(
             actor,
             critic.to(cfg.device),
             mode=algo.mode,
             relevance_threshold=algo.relevance_threshold.start,
-            keep_own_stream=algo.get("keep_own_stream", False),
+            keep_own_stream=algo.keep_own_stream,
             team_reward=algo.team_reward,
             clip_epsilon=algo.clip_epsilon,
-            target_critic=algo.get("target_update_tau") is not None,
+            target_critic=algo.target_update_tau is not None,
             **common,
         )
+        # GAE λ for the advantages Â_ij, TD(λ) for the critic's targets
         loss.make_value_estimator(
-            gamma=cfg.loss.gamma, lmbda=algo.gae_lambda, critic_lmbda=algo.critic_lambda
+            gamma=algo.gamma, lmbda=algo.gae_lambda, critic_lmbda=algo.critic_lambda
         )
         return loss
     critic_cls, loss_cls = {
@@ -101,7 +101,8 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
         num_cells=tuple(cfg.model.coma_critic.num_cells),
     ).to(cfg.device)
     loss = loss_cls(actor, critic, **common)
-    loss.make_value_estimator(gamma=cfg.loss.gamma, lmbda=algo.critic_lambda)
+    # COMA's only λ is its critic's: TD(λ) targets from the target critic
+    loss.make_value_estimator(gamma=algo.gamma, lmbda=algo.critic_lambda)
     return loss
 
 
@@ -110,10 +111,10 @@ def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule
 
     With ``per_agent: true`` start and end are fractions of uniform attention, ε = c / M.
     """
-    schedule = cfg.algorithm.get("relevance_threshold")
-    if not isinstance(loss, PRDLoss) or schedule is None:
+    if not isinstance(loss, PRDLoss):
         return None
-    scale = 1.0 / loss.n_agents if schedule.get("per_agent", False) else 1.0
+    schedule = cfg.algorithm.relevance_threshold
+    scale = 1.0 / loss.n_agents if schedule.per_agent else 1.0
     return LinearSchedule(
         loss, start=schedule.start * scale, end=schedule.end * scale, num_steps=schedule.episodes
     )
@@ -122,7 +123,7 @@ def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule
 def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate | None:
     """A target critic (COMA's; PRD's when ``tau`` is set) follows the online one by ``tau``
     after every critic step (a soft update)."""
-    tau = cfg.algorithm.get("target_update_tau")
+    tau = cfg.algorithm.target_update_tau
     return None if tau is None else SoftUpdate(loss, tau=tau)
 
 
@@ -164,7 +165,6 @@ def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):
             [create_env] * cfg.collector.num_workers, policy, cat_results=0, **kwargs
         )
     return Collector(create_env(), policy, **kwargs)
-
 
 
 def start_batch(collector, seed: int, iteration: int) -> None:

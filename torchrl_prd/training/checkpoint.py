@@ -1,18 +1,39 @@
 """Checkpoints that resume a run exactly: networks, optimisers, schedules, RNGs and counters.
 
 Everything is stored as tensors and plain containers so that ``torch.load(weights_only=True)``
-can read it back.
+can read it back. A run directory (Hydra's, with ``.hydra/config.yaml``) keeps its checkpoints
+in ``checkpoint.dir`` (``checkpoints/``): ``iteration<N>.pt`` every ``checkpoint.interval``
+iterations and ``last.pt`` at the end.
 """
 from __future__ import annotations
 
 import random
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["rng_state", "set_rng_state", "save_checkpoint", "load_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "find_checkpoint",
+    "load_checkpoint",
+    "rng_state",
+    "run_checkpoints",
+    "run_dir_of",
+    "save_checkpoint",
+    "set_rng_state",
+]
+
+RUN_CONFIG = Path(".hydra") / "config.yaml"
+# what every checkpoint of examples/prd_ac.py holds
+REQUIRED_KEYS = ("loss", "iteration")
+
+
+class CheckpointError(ValueError):
+    """A file that is not a training checkpoint, or a folder that holds none."""
 
 
 def rng_state() -> dict[str, Any]:
@@ -58,7 +79,67 @@ def save_checkpoint(path: str | Path, **state: Any) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The state saved at ``path`` (tensors on the CPU), or a one-line error saying why not."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"resume={str(path)!r}: no checkpoint file there")
-    return torch.load(path, weights_only=True)
+        raise FileNotFoundError(f"{path}: no checkpoint file there")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # pickle, zip and torch errors alike: the file is something else
+        raise CheckpointError(
+            f"{path} is not a checkpoint: torch.load cannot read it ({type(err).__name__})"
+        ) from None
+    if not isinstance(state, dict) or not all(key in state for key in REQUIRED_KEYS):
+        raise CheckpointError(
+            f"{path} is not a training checkpoint: it holds no {' and '.join(REQUIRED_KEYS)}"
+        )
+    return state
+
+
+_ITERATION = re.compile(r"iteration(\d+)\.pt")
+
+
+def run_checkpoints(run_dir: str | Path, cfg: DictConfig | None = None) -> list[Path]:
+    """A training run's checkpoints ``iteration<N>.pt``, by iteration, plus ``last.pt`` if newer.
+
+    The checkpoint folder is ``cfg.checkpoint.dir`` (relative to ``run_dir``, as Hydra runs
+    with ``chdir``), ``run_dir/checkpoints`` by default.
+    """
+    run_dir = Path(run_dir)
+    folder = Path(cfg.checkpoint.dir) if cfg is not None else Path("checkpoints")
+    folder = folder if folder.is_absolute() else run_dir / folder
+    found = sorted(
+        (int(m.group(1)), path)
+        for path in folder.glob("iteration*.pt")
+        if (m := _ITERATION.fullmatch(path.name))
+    )
+    paths = [path for _, path in found]
+    last = folder / "last.pt"
+    if last.is_file():
+        if not found or load_checkpoint(last)["iteration"] > found[-1][0]:
+            paths.append(last)
+    return paths
+
+
+def find_checkpoint(path: str | Path, cfg: DictConfig | None = None) -> Path:
+    """``path`` if it is a file, else the latest checkpoint of the run directory ``path``."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such checkpoint file or run directory")
+    if cfg is None and (path / RUN_CONFIG).is_file():
+        cfg = OmegaConf.load(path / RUN_CONFIG)  # its checkpoint.dir
+    paths = run_checkpoints(path, cfg)
+    if not paths:
+        raise CheckpointError(f"{path} holds no checkpoint (no last.pt or iteration<N>.pt)")
+    return paths[-1]
+
+
+def run_dir_of(checkpoint: str | Path) -> Path | None:
+    """The run directory a checkpoint was saved in: the nearest folder above it holding
+    ``.hydra/config.yaml``, or ``None``."""
+    for folder in list(Path(checkpoint).parents)[:4]:
+        if (folder / RUN_CONFIG).is_file():
+            return folder
+    return None

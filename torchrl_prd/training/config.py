@@ -1,55 +1,405 @@
-"""Checks a training config before anything is built, naming the option at fault."""
+"""The training config: its options (one schema), earlier layouts read back, and its checks.
+
+A config has one section per reader (``conf/prd_ac.yaml``): ``task`` (the environment),
+``collector``, ``model`` (the networks), ``algorithm`` (the loss, its value estimator, ε schedule
+and target critic), ``optim`` (optimisers and the per-batch update), ``eval``, ``checkpoint`` and
+``logger``. A name means one thing everywhere: ``gae_lambda`` is the λ of PRD's advantages,
+``critic_lambda`` the λ of every critic's TD(λ) targets, ``gamma`` the discount of both.
+
+:func:`validate_config` rejects an unknown or missing option (naming the closest valid ones)
+and an impossible value before anything is built; :func:`upgrade_config` reads a config saved
+by an earlier version in today's layout.
+"""
 from __future__ import annotations
 
-from omegaconf import DictConfig
+import dataclasses
+import difflib
+import typing
+import warnings
+from dataclasses import dataclass
+from typing import Any, Optional
+
+from omegaconf import DictConfig, OmegaConf
 
 from torchrl_prd.envs import TASKS
 from torchrl_prd.objectives import PRD_MODES
 
-__all__ = ["ConfigError", "validate_config"]
+__all__ = [
+    "ConfigError",
+    "LOSSES",
+    "RESUME_MAY_CHANGE",
+    "TrainingConfig",
+    "check_resume",
+    "config_keys",
+    "unknown_key_message",
+    "upgrade_config",
+    "validate_config",
+]
 
 LOSSES = ("prd", "coma", "coma_indiv")
 
 
 class ConfigError(ValueError):
-    """A training option with an impossible value."""
+    """A training option that is unknown, missing, or has an impossible value."""
 
 
+# --- the schema: every option, with its type -------------------------------------------------
+@dataclass
+class TaskConfig:
+    name: str  # a task of torchrl_prd.envs.TASKS
+    n_agents: int
+    max_steps: int  # the time limit (a truncation)
+    kwargs: dict  # extra scenario arguments, free-form
+
+
+@dataclass
+class CollectorConfig:
+    num_envs: int  # vectorised envs per worker: episodes per iteration
+    num_workers: int
+    iterations: int  # collected batches, one update each
+
+
+@dataclass
+class PRDCriticConfig:
+    embed_dim: int
+    hidden_dim: Optional[int]
+    null_attention: bool
+    qk_norm: bool
+    center_queries: bool
+
+
+@dataclass
+class COMACriticConfig:
+    num_cells: list[int]
+
+
+@dataclass
+class ModelConfig:
+    actor_cells: list[int]
+    prd_critic: PRDCriticConfig
+    coma_critic: COMACriticConfig
+
+
+@dataclass
+class AlgorithmConfig:
+    """What every algorithm's loss, value estimator and target critic read."""
+
+    name: str  # the label of runs and logs
+    loss: str  # the LossModule: one of LOSSES
+    gamma: float
+    critic_lambda: float  # λ of the critic's TD(λ) targets
+    entropy_coeff: float
+    critic_coeff: float
+    epochs: int  # optimisation passes over each batch
+    target_update_tau: Optional[float]  # soft-update rate of a target critic; None: none
+
+
+@dataclass
+class ThresholdScheduleConfig:
+    start: float
+    end: float
+    episodes: int
+    per_agent: bool  # start and end are fractions of uniform attention, ε = c / M
+
+
+@dataclass
+class PRDAlgorithmConfig(AlgorithmConfig):
+    """The PRD family's options on top of every algorithm's (``algorithm.loss: prd``)."""
+
+    mode: str  # the credit gate: one of PRD_MODES
+    keep_own_stream: bool
+    team_reward: bool
+    gae_lambda: float  # λ of the pairwise GAE advantages
+    clip_epsilon: Optional[float]
+    relevance_threshold: ThresholdScheduleConfig
+
+
+@dataclass
+class OptimConfig:
+    actor_lr: float
+    critic_lr: float
+    max_grad_norm: float
+    critic_minibatch_episodes: int  # episodes per critic-only step; 0: none
+
+
+@dataclass
+class EvalConfig:
+    interval: int
+    episodes: int
+
+
+@dataclass
+class CheckpointConfig:
+    interval: int
+    dir: str
+
+
+@dataclass
+class LoggerConfig:
+    backend: str
+    project: Optional[str] = None  # W&B only
+    offline: Optional[bool] = None  # W&B only
+
+
+@dataclass
+class TrainingConfig:
+    """The whole config of ``examples/prd_ac.py`` (fields with a default may be left out)."""
+
+    seed: int
+    device: str
+    task: TaskConfig
+    collector: CollectorConfig
+    model: ModelConfig
+    algorithm: AlgorithmConfig  # PRDAlgorithmConfig for the PRD family
+    optim: OptimConfig
+    eval: EvalConfig
+    checkpoint: CheckpointConfig
+    logger: LoggerConfig
+    resume: Optional[str]
+    progress_bar: bool
+
+
+def _schema_of(schema: type, section: Any) -> type:
+    # the algorithm section's options depend on its loss
+    if schema is AlgorithmConfig and isinstance(section, dict) and section.get("loss") == "prd":
+        return PRDAlgorithmConfig
+    return schema
+
+
+def config_keys(loss: str = "prd") -> list[str]:
+    """Every option's dotted name for a config whose ``algorithm.loss`` is ``loss``."""
+    return sorted(_leaf_types(TrainingConfig, {"algorithm": {"loss": loss}}))
+
+
+def _leaf_types(schema: type, cfg: Any, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for name, kind in typing.get_type_hints(schema).items():
+        sub = cfg.get(name) if isinstance(cfg, dict) else None
+        if dataclasses.is_dataclass(kind):
+            out.update(_leaf_types(_schema_of(kind, sub), sub, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = kind
+    return out
+
+
+def _optional_keys(schema: type, prefix: str = "") -> set[str]:
+    keys = set()
+    for field in dataclasses.fields(schema):
+        kind = typing.get_type_hints(schema)[field.name]
+        if dataclasses.is_dataclass(kind):
+            keys |= _optional_keys(kind, f"{prefix}{field.name}.")
+        elif field.default is not dataclasses.MISSING:
+            keys.add(f"{prefix}{field.name}")
+    return keys
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and key != "kwargs":  # kwargs: one free-form option
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def closest_keys(key: str, valid: list[str]) -> list[str]:
+    """Up to three valid dotted names closest to ``key`` (else its section's names)."""
+    close = difflib.get_close_matches(key, valid, n=3, cutoff=0.6)
+    if close:
+        return close
+    section = key.rpartition(".")[0]
+    return [k for k in valid if section and k.startswith(section + ".")][:6]
+
+
+def unknown_key_message(key: str, valid: list[str]) -> str:
+    """One line for an option that does not exist: its new name, or the closest valid ones."""
+    if key in MOVED:
+        return f"{key} is now {MOVED[key]}"
+    if key in PRD_ONLY_KEYS:
+        return f"{key} is an option of the PRD family (algorithm.loss=prd) only"
+    hint = closest_keys(key, valid)
+    return f"unknown option {key}" + (f"; did you mean {', '.join(hint)}?" if hint else "")
+
+
+def _check_keys(tree: dict) -> None:
+    leaf_types = _leaf_types(TrainingConfig, tree)
+    valid = sorted(leaf_types)
+    flat = _flatten(tree)
+    unknown = [k for k in flat if k not in leaf_types]
+    if unknown:
+        raise ConfigError(unknown_key_message(unknown[0], valid))
+    missing = [k for k in valid if k not in flat and k not in _optional_keys(TrainingConfig)]
+    if missing:
+        raise ConfigError(f"missing option(s): {', '.join(missing)}")
+    for key, value in flat.items():
+        if not _has_type(value, leaf_types[key]):
+            raise ConfigError(f"{key} must be {_type_name(leaf_types[key])}, got {value!r}")
+
+
+def _has_type(value: Any, kind: Any) -> bool:
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is typing.Union:  # Optional[X]
+        return any(_has_type(value, arg) for arg in args)
+    if kind is type(None):
+        return value is None
+    if origin is list:
+        return isinstance(value, list) and all(_has_type(v, args[0]) for v in value)
+    if kind is float:  # an int is a float; a bool is neither
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def _type_name(kind: Any) -> str:
+    if typing.get_origin(kind) is typing.Union:
+        return " or ".join(_type_name(a) for a in typing.get_args(kind))
+    if typing.get_origin(kind) is list:
+        return f"a list of {_type_name(typing.get_args(kind)[0])}"
+    return {type(None): "null", int: "an integer", float: "a number", bool: "true or false",
+            str: "a string", dict: "a mapping"}.get(kind, str(kind))
+
+
+# --- earlier layouts ---------------------------------------------------------------------------
+# where keys of earlier layouts live now (γ and the coefficients sat in a `loss` section; the
+# first layout had one critic width for both critics)
+MOVED = {
+    "loss.gamma": "algorithm.gamma",
+    "loss.entropy_coeff": "algorithm.entropy_coeff",
+    "loss.critic_coeff": "algorithm.critic_coeff",
+    "model.critic_embed_dim": "model.prd_critic.embed_dim",
+    "model.critic_hidden_dim": "model.prd_critic.hidden_dim",
+}
+# options added after runs were saved without them: such a run trained without the option
+ADDED_SINCE = {
+    "model.prd_critic.null_attention": False,
+    "model.prd_critic.qk_norm": False,
+    "model.prd_critic.center_queries": False,
+    "optim.critic_minibatch_episodes": 0,
+    "algorithm.keep_own_stream": False,
+    "algorithm.relevance_threshold.per_agent": False,
+}
+# COMA's configs used to inherit these from PRD-AC's, unused
+PRD_ONLY_KEYS = tuple(
+    f"algorithm.{f.name}"
+    for f in dataclasses.fields(PRDAlgorithmConfig)
+    if f.name not in {g.name for g in dataclasses.fields(AlgorithmConfig)}
+)
+
+
+def _pop(tree: dict, key: str) -> Any:
+    *parents, leaf = key.split(".")
+    for part in parents:
+        tree = tree.get(part)
+        if not isinstance(tree, dict):
+            return dataclasses.MISSING
+    return tree.pop(leaf, dataclasses.MISSING)
+
+
+def _get(tree: dict, key: str) -> Any:
+    for part in key.split("."):
+        if not isinstance(tree, dict) or part not in tree:
+            return dataclasses.MISSING
+        tree = tree[part]
+    return tree
+
+
+def _set(tree: dict, key: str, value: Any) -> None:
+    *parents, leaf = key.split(".")
+    for part in parents:
+        tree = tree.setdefault(part, {})
+    tree[leaf] = value
+
+
+def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
+    """``cfg`` in today's layout; a config saved by an earlier version keeps its meaning.
+
+    Keys of earlier layouts move to their new names (:data:`MOVED`; the first layout's one
+    critic width sets both critics), COMA configs drop the PRD-only keys they inherited, and
+    options added since (:data:`ADDED_SINCE`) get the value the run trained with (off). A
+    config that is partly written (a run's few fields) stays partial. With ``warn``, a config
+    that needed moving raises a :class:`FutureWarning` naming the old and new keys.
+    """
+    tree = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
+    tree = typing.cast(dict, OmegaConf.to_container(OmegaConf.create(tree)))  # a deep copy
+    moved = []
+    legacy = isinstance(tree.get("loss"), dict) or "critic_embed_dim" in tree.get("model", {})
+    for old, new in MOVED.items():
+        value = _pop(tree, old)
+        if value is dataclasses.MISSING:
+            continue
+        if _get(tree, new) is not dataclasses.MISSING:
+            raise ConfigError(f"{old} is now {new}: set only {new}")
+        _set(tree, new, value)
+        if old == "model.critic_hidden_dim":
+            _set(tree, "model.coma_critic.num_cells", [value, value])
+        moved.append(f"{old} -> {new}")
+    if tree.get("loss") == {}:
+        del tree["loss"]
+    algorithm = tree.get("algorithm")
+    if isinstance(algorithm, dict) and algorithm.get("loss") in ("coma", "coma_indiv"):
+        for key in PRD_ONLY_KEYS:
+            _pop(tree, key)
+    if legacy:
+        for key, value in ADDED_SINCE.items():
+            parent = key.rpartition(".")[0]
+            if key in PRD_ONLY_KEYS and (algorithm or {}).get("loss") != "prd":
+                continue
+            if isinstance(_get(tree, parent), dict) and _get(tree, key) is dataclasses.MISSING:
+                _set(tree, key, value)
+    if warn and moved:
+        warnings.warn(
+            f"config keys of an earlier layout were moved: {', '.join(moved)}; "
+            "write the new names (conf/prd_ac.yaml)",
+            FutureWarning,
+            stacklevel=2,
+        )
+    return OmegaConf.create(tree)
+
+
+# --- the checks --------------------------------------------------------------------------------
 def _positive_int(cfg: DictConfig, path: str, *, minimum: int = 1) -> None:
-    value = _get(cfg, path)
+    value = OmegaConf.select(cfg, path)
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ConfigError(f"{path} must be an integer >= {minimum}, got {value!r}")
 
 
-def _get(cfg: DictConfig, path: str):
-    node = cfg
-    for part in path.split("."):
-        node = node[part]
-    return node
+def _in_unit_interval(cfg: DictConfig, path: str) -> None:
+    value = OmegaConf.select(cfg, path)
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{path}={value} must lie in [0, 1]")
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Raise :class:`ConfigError` for an unknown task/loss/mode or an impossible size or rate."""
+def validate_config(cfg: DictConfig) -> DictConfig:
+    """``cfg`` checked (and in today's layout, see :func:`upgrade_config`), or a
+    :class:`ConfigError` naming the option at fault: an unknown or missing option, a value
+    of the wrong type, an unknown task/loss/mode, or an impossible size or rate.
+    """
+    cfg = upgrade_config(cfg, warn=True)
+    loss = OmegaConf.select(cfg, "algorithm.loss")
+    if loss not in LOSSES:
+        raise ConfigError(f"algorithm.loss={loss!r} is unknown; available: {list(LOSSES)}")
+    _check_keys(OmegaConf.to_container(cfg, resolve=True))
+    algo = cfg.algorithm
     if cfg.task.name not in TASKS:
         raise ConfigError(f"task.name={cfg.task.name!r} is unknown; available: {sorted(TASKS)}")
-    algo = cfg.algorithm
-    if algo.loss not in LOSSES:
-        raise ConfigError(f"algorithm.loss={algo.loss!r} is unknown; available: {list(LOSSES)}")
     if algo.loss == "prd":
         if algo.mode not in PRD_MODES:
             raise ConfigError(f"algorithm.mode={algo.mode!r} must be one of {list(PRD_MODES)}")
-        eps = algo.relevance_threshold
         for name in ("start", "end"):
-            if not 0.0 <= eps[name] <= 1.0:
-                raise ConfigError(
-                    f"algorithm.relevance_threshold.{name}={eps[name]} must lie in [0, 1]"
-                )
+            _in_unit_interval(cfg, f"algorithm.relevance_threshold.{name}")
         _positive_int(cfg, "algorithm.relevance_threshold.episodes", minimum=0)
         if algo.clip_epsilon is not None and not 0 < algo.clip_epsilon < 1:
             raise ConfigError(f"algorithm.clip_epsilon={algo.clip_epsilon} must be in (0, 1)")
-    for path in ("algorithm.gae_lambda", "algorithm.critic_lambda", "loss.gamma"):
-        if not 0.0 <= _get(cfg, path) <= 1.0:
-            raise ConfigError(f"{path}={_get(cfg, path)} must lie in [0, 1]")
+        _in_unit_interval(cfg, "algorithm.gae_lambda")
+    elif algo.target_update_tau is None:
+        raise ConfigError(
+            f"algorithm.target_update_tau must be set for algorithm.loss={algo.loss}: its "
+            "TD(λ) targets come from a target critic that follows the online one at that rate"
+        )
+    for path in ("algorithm.critic_lambda", "algorithm.gamma"):
+        _in_unit_interval(cfg, path)
     for path in ("task.n_agents", "task.max_steps", "collector.num_envs",
                  "collector.num_workers", "collector.iterations", "algorithm.epochs"):
         _positive_int(cfg, path)
@@ -57,7 +407,51 @@ def validate_config(cfg: DictConfig) -> None:
     for path in ("eval.interval", "checkpoint.interval", "eval.episodes"):
         _positive_int(cfg, path, minimum=0)
     for path in ("optim.actor_lr", "optim.critic_lr", "optim.max_grad_norm"):
-        if not _get(cfg, path) > 0:
-            raise ConfigError(f"{path}={_get(cfg, path)} must be > 0")
-    if cfg.algorithm.get("target_update_tau") is not None and not 0 < algo.target_update_tau <= 1:
+        if not OmegaConf.select(cfg, path) > 0:
+            raise ConfigError(f"{path}={OmegaConf.select(cfg, path)} must be > 0")
+    if algo.target_update_tau is not None and not 0 < algo.target_update_tau <= 1:
         raise ConfigError(f"algorithm.target_update_tau={algo.target_update_tau} must be in (0, 1]")
+    return cfg
+
+
+# --- resuming ----------------------------------------------------------------------------------
+# what a resumed run may change: how long it runs and how it evaluates, logs and checkpoints
+RESUME_MAY_CHANGE = (
+    "collector.iterations", "eval.*", "logger.*", "checkpoint.interval", "progress_bar",
+    "device", "resume",
+)
+
+
+def _may_change_on_resume(key: str) -> bool:
+    return any(
+        key.startswith(allowed[:-1]) if allowed.endswith("*") else key == allowed
+        for allowed in RESUME_MAY_CHANGE
+    )
+
+
+def check_resume(stored: DictConfig, requested: DictConfig, iteration: int) -> None:
+    """Raise a one-line :class:`ConfigError` unless ``requested`` continues the run of
+    ``stored`` (a checkpoint's config, at ``iteration``): every option outside
+    :data:`RESUME_MAY_CHANGE` must agree, and ``collector.iterations`` must lie beyond it.
+    """
+    old = _flatten(OmegaConf.to_container(stored, resolve=True))
+    new = _flatten(OmegaConf.to_container(requested, resolve=True))
+    absent = "(absent)"
+    differ = [
+        key for key in sorted(old.keys() | new.keys())
+        if old.get(key, absent) != new.get(key, absent) and not _may_change_on_resume(key)
+    ]
+    if differ:
+        shown = ", ".join(
+            f"{key}={old.get(key, absent)} (requested {new.get(key, absent)})" for key in differ
+        )
+        raise ConfigError(
+            f"the checkpoint's run was trained with other options: {shown}; resume with the "
+            f"run's options (only {', '.join(RESUME_MAY_CHANGE[:-1])} may change)"
+        )
+    if requested.collector.iterations <= iteration:
+        raise ConfigError(
+            f"collector.iterations={requested.collector.iterations} is not beyond the "
+            f"checkpoint's iteration {iteration}: nothing left to train (set "
+            f"collector.iterations > {iteration} to continue)"
+        )
