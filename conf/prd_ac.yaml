@@ -58,8 +58,9 @@ resume: null              # a checkpoint (or run directory) to continue, in its 
 progress_bar: true
 
 hydra:
-  run:                    # a resumed run continues in the directory it was started in
+  run:                    # a resumed run continues in the directory it was started in ...
     dir: ${resumed_run_dir_or:outputs/${task.name}/${algorithm.name}/seed${seed}_${now:%Y-%m-%d_%H-%M-%S}}
+  output_subdir: ${unless_resuming:.hydra}  # ... whose .hydra/ keeps the config it started with
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${task.name}/${algorithm.name}/seed${seed}

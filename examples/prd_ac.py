@@ -35,7 +35,7 @@ from torchrl_prd.training import (
     restore,
     start_batch,
 )
-from torchrl_prd.training.cli import register_resolvers
+from torchrl_prd.training.cli import exit_on_config_error, register_resolvers, run_cli
 
 
 def train(cfg: DictConfig) -> dict[str, float]:
@@ -113,6 +113,7 @@ register_resolvers()  # before Hydra composes: a resumed run's hydra.run.dir is 
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="prd_ac")
+@exit_on_config_error
 def main(cfg: DictConfig) -> None:
     metrics = train(cfg)
     summary = {k: round(v, 4) for k, v in metrics.items() if "episode_reward" in k}
@@ -120,4 +121,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)  # a config error is one line (HYDRA_FULL_ERROR=1: the traceback)

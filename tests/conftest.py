@@ -1,4 +1,5 @@
-"""Shared fixtures: tiny actors, stub critics and hand-built batches for the loss tests."""
+"""Shared fixtures: tiny actors, stub critics and hand-built batches for the loss tests, and
+tiny training configs for the training tests."""
 from __future__ import annotations
 
 import os
@@ -6,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -15,6 +17,27 @@ from torchrl.modules import MLP, ProbabilisticActor
 # installed copy of another one
 ROOT = Path(__file__).resolve().parents[1]
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+
+# a training run of a few seconds: 3 episodes of 5 steps per iteration, 2 agents, tiny networks
+TINY = [
+    "task.n_agents=2",
+    "task.max_steps=5",
+    "collector.num_envs=3",
+    "collector.iterations=2",
+    "eval.interval=1",
+    "eval.episodes=2",
+    "checkpoint.interval=1",
+    "model.actor_cells=[16]",
+    "model.prd_critic.embed_dim=8",
+    "model.coma_critic.num_cells=[8]",
+    "progress_bar=false",
+]
+
+
+def tiny_config(*overrides: str):
+    """``conf/prd_ac.yaml`` composed with :data:`TINY` and ``overrides``, as the CLI would."""
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("prd_ac", overrides=[*TINY, *overrides])
 
 
 class PerAgentLogits(nn.Module):

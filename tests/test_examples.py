@@ -3,13 +3,15 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from conftest import TINY, tiny_config
+from omegaconf import OmegaConf
 
 from torchrl_prd.training import (
     ConfigError,
@@ -20,34 +22,17 @@ from torchrl_prd.training import (
     make_threshold_schedule,
     validate_config,
 )
+from torchrl_prd.training.cli import config_error_line, CONFIG_ERRORS
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "prd_ac.py"
 ALGORITHMS = sorted(p.stem for p in (ROOT / "conf" / "algorithm").glob("*.yaml"))
-TINY = [
-    "task.n_agents=2",
-    "task.max_steps=5",
-    "collector.num_envs=3",
-    "collector.iterations=2",
-    "eval.interval=1",
-    "eval.episodes=2",
-    "checkpoint.interval=1",
-    "model.actor_cells=[16]",
-    "model.prd_critic.embed_dim=8",
-    "model.coma_critic.num_cells=[8]",
-    "progress_bar=false",
-]
 
 
 def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=600
     )
-
-
-def tiny_config(*overrides: str):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose("prd_ac", overrides=[*TINY, *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -76,13 +61,42 @@ def test_every_algorithm_trains_from_the_command_line(tmp_path):
         assert len(rewards) == 2, algorithm
 
 
-def test_bad_config_stops_before_training_naming_the_option(tmp_path):
+def test_bad_config_stops_before_training_in_one_line(tmp_path):
     proc = run_script(*TINY, "algorithm.relevance_threshold.end=1.5", cwd=tmp_path)
     assert proc.returncode != 0
-    assert "algorithm.relevance_threshold.end=1.5 must lie in [0, 1]" in proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "error: algorithm.relevance_threshold.end=1.5 must lie in [0, 1] "
+        "(HYDRA_FULL_ERROR=1 shows the traceback)"
+    ]
     assert not list(tmp_path.rglob("*.pt"))
-    proc = run_script(*TINY, "algorithm=ppo_but_wrong", cwd=tmp_path)
-    assert proc.returncode != 0 and "ppo_but_wrong" in proc.stderr
+    # with HYDRA_FULL_ERROR=1 the traceback stays
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), *TINY, "algorithm=ppo_but_wrong"], cwd=tmp_path,
+        capture_output=True, text=True, timeout=600, env={**os.environ, "HYDRA_FULL_ERROR": "1"},
+    )
+    assert proc.returncode != 0
+    assert "Traceback" in proc.stderr and "ppo_but_wrong" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "overrides,line",
+    [
+        (["bogus=1"], "unknown option bogus; valid: algorithm, checkpoint, collector, device"),
+        (["+optim.actor_lrr=1"], "unknown option optim.actor_lrr; did you mean optim.actor_lr?"),
+        (["loss.gamma=0.9"], "loss.gamma is now algorithm.gamma"),
+        (["algorithm=coma", "algorithm.relevance_threshold.episodes=10"],
+         "algorithm.relevance_threshold.episodes is an option of the PRD family"),
+        (["algorithm=ppo_but_wrong"],
+         "algorithm=ppo_but_wrong: no such choice in conf/algorithm/; available: coma, "),
+        (["task=collision_v1"], "task has no default choice to override: write +task=collision_v1"),
+        (["+seed=3"], "+seed: seed is already an option; set it without the +"),
+    ],
+)
+def test_config_errors_read_as_one_line_naming_the_option(overrides, line):
+    with pytest.raises(CONFIG_ERRORS) as err:
+        validate_config(tiny_config(*overrides))  # Hydra composes, then the schema checks
+    assert config_error_line(err.value).startswith(line)
+    assert "\n" not in config_error_line(err.value)
 
 
 @pytest.mark.parametrize(
@@ -125,6 +139,8 @@ def test_critic_minibatches_give_the_critic_its_own_steps(train, tmp_path, monke
             optim: {int(s["step"]) for s in state[optim]["state"].values()}
             for optim in ("actor_optim", "critic_optim")
         }
+        # ε follows the 2 x 3 episodes, not the 2 batches
+        assert state["threshold"]["step_count"] == state["episodes"] == 6
     # two iterations: the actor steps once per batch either way, the critic 1 + minibatches
     assert steps[0] == {"actor_optim": {2}, "critic_optim": {2}}
     assert steps[1] == {"actor_optim": {2}, "critic_optim": {2 * (1 + 3)}}
@@ -153,6 +169,27 @@ def test_resumed_run_ends_with_the_uninterrupted_parameters(train, tmp_path, mon
             for name, value in state.items():
                 assert torch.equal(states[1][index][name], value), (optim, index, name)
     assert resumed["threshold"] == straight["threshold"]
+
+
+def test_resume_from_the_command_line_continues_in_the_run_directory(train, tmp_path,
+                                                                    monkeypatch):
+    run = tmp_path / "outputs" / "run"
+    run.mkdir(parents=True)
+    monkeypatch.chdir(run)
+    cfg = tiny_config("collector.iterations=3")
+    train(cfg)  # iterations 1, 2, 3: 3 episodes each, a checkpoint after each
+    (run / ".hydra").mkdir()
+    OmegaConf.save(cfg, run / ".hydra" / "config.yaml")  # as Hydra writes it
+    # a relative path, from where the command starts (Hydra then runs in the run directory)
+    proc = run_script(*TINY, "collector.iterations=4",
+                      "resume=outputs/run/checkpoints/iteration1.pt", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert [p.name for p in (tmp_path / "outputs").iterdir()] == ["run"]  # no second run dir
+    assert OmegaConf.load(run / ".hydra" / "config.yaml") == cfg  # the run's, as it started
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["iteration"] == 4
+    log = run / "logs" / "paired_agents_prd_ac_seed0" / "scalars" / "train" / "episodes.csv"
+    steps = [int(line.split(",")[0]) for line in log.read_text().splitlines()]
+    assert steps == [3, 6, 9, 12]  # the first run's iterations 2 and 3 gave way to the resumed
 
 
 def test_same_seed_same_metrics(train, tmp_path, monkeypatch):

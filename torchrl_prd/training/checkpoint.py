@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 __all__ = [
     "CheckpointError",
+    "CheckpointNotFoundError",
     "find_checkpoint",
     "load_checkpoint",
     "rng_state",
@@ -34,6 +35,10 @@ REQUIRED_KEYS = ("loss", "iteration")
 
 class CheckpointError(ValueError):
     """A file that is not a training checkpoint, or a folder that holds none."""
+
+
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
+    """A checkpoint or run directory that does not exist."""
 
 
 def rng_state() -> dict[str, Any]:
@@ -82,7 +87,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """The state saved at ``path`` (tensors on the CPU), or a one-line error saying why not."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no checkpoint file there")
+        raise CheckpointNotFoundError(f"{path}: no checkpoint file there")
     try:
         state = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as err:  # pickle, zip and torch errors alike: the file is something else
@@ -127,7 +132,7 @@ def find_checkpoint(path: str | Path, cfg: DictConfig | None = None) -> Path:
     if path.is_file():
         return path
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such checkpoint file or run directory")
+        raise CheckpointNotFoundError(f"{path}: no such checkpoint file or run directory")
     if cfg is None and (path / RUN_CONFIG).is_file():
         cfg = OmegaConf.load(path / RUN_CONFIG)  # its checkpoint.dir
     paths = run_checkpoints(path, cfg)

@@ -1,18 +1,45 @@
-"""The Hydra command line of the training example: where a resumed run writes.
+"""The Hydra command line of the training example: where a resumed run writes, and config
+errors in one line.
 
 ``conf/prd_ac.yaml`` sets ``hydra.run.dir: ${resumed_run_dir_or:<a new directory>}``, so that
 ``resume=<checkpoint or run dir>`` continues in the run's own directory (logs and checkpoints
-together) instead of a new one. Call :func:`register_resolvers` before Hydra composes.
+together) instead of a new one, and ``hydra.output_subdir: ${unless_resuming:.hydra}``, so that
+the run's ``.hydra/config.yaml`` stays the one it started with (each checkpoint stores the
+config it was written under); call :func:`register_resolvers` before Hydra composes.
+
+A config error (an unknown or missing option, a bad value, an unknown config choice, a path
+that holds no checkpoint) is reported as one line without a traceback: :func:`run_cli` runs
+the ``@hydra.main`` function and reports errors in composing the config,
+:func:`exit_on_config_error` (under ``@hydra.main``) those the job raises. ``HYDRA_FULL_ERROR=1``
+keeps Hydra's reports with the traceback.
 """
 from __future__ import annotations
 
+import functools
+import os
+import re
+import sys
 from pathlib import Path
+from typing import Any, Callable
 
+from hydra.errors import CompactHydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from torchrl_prd.training.checkpoint import RUN_CONFIG, run_dir_of
+from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
+from torchrl_prd.training.config import config_keys, ConfigError, unknown_key_message
 
-__all__ = ["register_resolvers", "resumed_run_dir_or"]
+__all__ = [
+    "config_error_line",
+    "exit_on_config_error",
+    "register_resolvers",
+    "resumed_run_dir_or",
+    "run_cli",
+    "unless_resuming",
+]
+
+# errors in what the user asked for, as opposed to errors in the code
+CONFIG_ERRORS = (CompactHydraException, OmegaConfBaseException, ConfigError, CheckpointError)
 
 
 def resumed_run_dir_or(new_dir: str, *, _root_: DictConfig) -> str:
@@ -27,5 +54,71 @@ def resumed_run_dir_or(new_dir: str, *, _root_: DictConfig) -> str:
     return str(run_dir) if run_dir is not None else new_dir
 
 
+def unless_resuming(value: str, *, _root_: DictConfig) -> str | None:
+    """``value``, or ``None`` for a resumed run (Hydra then writes no ``.hydra/`` folder)."""
+    return None if _root_.get("resume") else value
+
+
 def register_resolvers() -> None:
     OmegaConf.register_new_resolver("resumed_run_dir_or", resumed_run_dir_or, replace=True)
+    OmegaConf.register_new_resolver("unless_resuming", unless_resuming, replace=True)
+
+
+def config_error_line(err: BaseException) -> str:
+    """``err`` (Hydra's composition errors, a :class:`ConfigError`, a
+    :class:`CheckpointError`) as one line that names the option at fault."""
+    message = str(err)
+    if isinstance(err, MissingConfigException) and err.missing_cfg_file and err.options:
+        group, _, choice = err.missing_cfg_file.rpartition("/")
+        return f"{group}={choice}: no such choice in conf/{group}/; available: " + ", ".join(
+            err.options
+        )
+    if match := re.match(r"Could not override '(.+)'\. No match in the defaults list.*use (\S+)",
+                         message, re.DOTALL):
+        return f"{match[1]} has no default choice to override: write {match[2]}"
+    if match := re.match(r"Could not override '(.+)'\.", message):
+        return unknown_key_message(match[1], config_keys("prd"))  # the PRD family's: all keys
+    if match := re.match(r"Could not append to config\. An item is already at '(.+)'", message):
+        return f"+{match[1]}: {match[1]} is already an option; set it without the +"
+    first_paragraph = message.split("\n\n")[0]
+    return " ".join(line.strip() for line in first_paragraph.splitlines() if line.strip())
+
+
+_one_line_reports = False  # True while run_cli runs a command without HYDRA_FULL_ERROR=1
+
+
+def _exit(err: BaseException) -> None:
+    sys.exit(f"error: {config_error_line(err)} (HYDRA_FULL_ERROR=1 shows the traceback)")
+
+
+def run_cli(main: Callable[[], Any]) -> None:
+    """Run ``main`` (a ``@hydra.main`` function); exit with one line on a config error."""
+    global _one_line_reports
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        main()
+        return
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra then raises its errors instead of printing
+    _one_line_reports = True
+    try:
+        main()
+    except CONFIG_ERRORS as err:
+        _exit(err)
+    finally:
+        del os.environ["HYDRA_FULL_ERROR"]
+        _one_line_reports = False
+
+
+def exit_on_config_error(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
+    """Decorate a Hydra task function: under :func:`run_cli`, a config error it raises exits
+    with one line (before Hydra adds its own "Error executing job" line)."""
+
+    @functools.wraps(task)
+    def job(cfg: DictConfig) -> Any:
+        try:
+            return task(cfg)
+        except CONFIG_ERRORS as err:
+            if not _one_line_reports:
+                raise
+            _exit(err)
+
+    return job

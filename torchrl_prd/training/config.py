@@ -203,23 +203,28 @@ def _flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def closest_keys(key: str, valid: list[str]) -> list[str]:
-    """Up to three valid dotted names closest to ``key`` (else its section's names)."""
-    close = difflib.get_close_matches(key, valid, n=3, cutoff=0.6)
-    if close:
-        return close
-    section = key.rpartition(".")[0]
-    return [k for k in valid if section and k.startswith(section + ".")][:6]
-
-
 def unknown_key_message(key: str, valid: list[str]) -> str:
-    """One line for an option that does not exist: its new name, or the closest valid ones."""
+    """One line for an option that does not exist: its new name, or the closest valid ones
+    (else the valid names of its section)."""
     if key in MOVED:
         return f"{key} is now {MOVED[key]}"
-    if key in PRD_ONLY_KEYS:
+    if any(key == k or key.startswith(k + ".") for k in PRD_ONLY_KEYS):
         return f"{key} is an option of the PRD family (algorithm.loss=prd) only"
-    hint = closest_keys(key, valid)
-    return f"unknown option {key}" + (f"; did you mean {', '.join(hint)}?" if hint else "")
+    section, _, name = key.rpartition(".")
+    siblings = [k for k in valid if k.rpartition(".")[0] == section]
+    close = _close_names(name, siblings) or _close_names(name, valid)  # its own section first
+    if close:
+        return f"unknown option {key}; did you mean {', '.join(close)}?"
+    near = siblings if section else sorted({k.split(".")[0] for k in valid})
+    return f"unknown option {key}; valid: {', '.join(near)}"
+
+
+def _close_names(name: str, keys: list[str]) -> list[str]:
+    by_name: dict[str, list[str]] = {}
+    for key in keys:
+        by_name.setdefault(key.rpartition(".")[2], []).append(key)
+    matches = difflib.get_close_matches(name, list(by_name), n=3, cutoff=0.7)
+    return [key for match in matches for key in by_name[match]][:3]
 
 
 def _check_keys(tree: dict) -> None:
@@ -324,7 +329,7 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
     tree = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
     tree = typing.cast(dict, OmegaConf.to_container(OmegaConf.create(tree)))  # a deep copy
     moved = []
-    legacy = isinstance(tree.get("loss"), dict) or "critic_embed_dim" in tree.get("model", {})
+    legacy = isinstance(tree.get("loss"), dict) or "critic_embed_dim" in (tree.get("model") or {})
     for old, new in MOVED.items():
         value = _pop(tree, old)
         if value is dataclasses.MISSING:
@@ -338,10 +343,10 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
     if tree.get("loss") == {}:
         del tree["loss"]
     algorithm = tree.get("algorithm")
-    if isinstance(algorithm, dict) and algorithm.get("loss") in ("coma", "coma_indiv"):
-        for key in PRD_ONLY_KEYS:
-            _pop(tree, key)
     if legacy:
+        if isinstance(algorithm, dict) and algorithm.get("loss") in ("coma", "coma_indiv"):
+            for key in PRD_ONLY_KEYS:
+                _pop(tree, key)
         for key, value in ADDED_SINCE.items():
             parent = key.rpartition(".")[0]
             if key in PRD_ONLY_KEYS and (algorithm or {}).get("loss") != "prd":

@@ -1,0 +1,139 @@
+"""One run built and restored: the loop's schedules and followers, and checkpoint round trips."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import tiny_config
+from omegaconf import OmegaConf
+
+from torchrl_prd.training import (
+    build,
+    CheckpointError,
+    ConfigError,
+    find_checkpoint,
+    restore,
+    TrainingRun,
+)
+
+# the three loss families, each with a target critic (COMA's own, PRD's on request)
+FAMILIES = {
+    "prd_ac": ["algorithm.target_update_tau=0.1"],
+    "coma": [],
+    "coma_indiv": [],
+}
+
+
+def collect(run: TrainingRun, batches: int) -> list:
+    data = iter(run.collector)
+    return [next(data) for _ in range(batches)]
+
+
+def params(tensors) -> list[torch.Tensor]:
+    return [t.detach().clone() for t in tensors.values(True, True)]
+
+
+def test_epsilon_advances_per_episode_not_per_batch():
+    # 3 episodes per batch: after 2 batches ε has covered 6 of its 10 episodes
+    run = build(tiny_config("algorithm.relevance_threshold.episodes=10"))
+    for data in collect(run, 2):
+        run.update(data)
+    assert run.episodes == 6 and run.threshold.step_count == 6
+    assert float(run.loss.relevance_threshold) == pytest.approx(0.01 * 6 / 10)
+
+
+@pytest.mark.parametrize("algorithm", sorted(FAMILIES))
+def test_target_critic_moves_by_a_soft_update_after_each_update(algorithm):
+    cfg = tiny_config(f"algorithm={algorithm}", "optim.critic_minibatch_episodes=0",
+                      *FAMILIES[algorithm])
+    run = build(cfg)
+    tau = cfg.algorithm.target_update_tau
+    (data,) = collect(run, 1)
+    before = params(run.loss.target_critic_network_params)
+    run.update(data)
+    online = params(run.loss.critic_network_params)
+    after = params(run.loss.target_critic_network_params)
+    # one critic step (the joint one), then target <- (1 - tau) target + tau online
+    for t0, t1, theta in zip(before, after, online):
+        torch.testing.assert_close(t1, (1 - tau) * t0 + tau * theta)
+    assert any(not torch.equal(t0, t1) for t0, t1 in zip(before, after))
+
+
+@pytest.mark.parametrize("algorithm", ["prd_ac", "coma"])
+def test_target_critic_follows_every_critic_step(algorithm, monkeypatch):
+    # one episode per critic minibatch: 3 critic-only steps after the joint one
+    run = build(tiny_config(f"algorithm={algorithm}", "optim.critic_minibatch_episodes=1",
+                            *FAMILIES[algorithm]))
+    steps = []
+    monkeypatch.setattr(run.target_updater, "step", lambda: steps.append(1))
+    for data in collect(run, 2):
+        run.update(data)
+    assert len(steps) == 2 * (1 + 3)
+    critic_steps = {int(s["step"]) for s in run.critic_optim.state.values()}
+    assert critic_steps == {len(steps)}
+
+
+def assert_same_tensors(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key, value in a.items():
+        if isinstance(value, dict):
+            assert_same_tensors(value, b[key])
+        elif isinstance(value, torch.Tensor):
+            assert torch.equal(value, b[key]), key
+        else:
+            assert value == b[key], key
+
+
+@pytest.mark.parametrize("algorithm", sorted(FAMILIES))
+def test_restore_gives_back_the_state_of_everything_build_made(algorithm, tmp_path):
+    run = build(tiny_config(f"algorithm={algorithm}", *FAMILIES[algorithm]))
+    for data in collect(run, 2):
+        run.update(data)
+    path = run.save(tmp_path / "checkpoints" / "last.pt")
+
+    restored = restore(path)
+    saved, loaded = run.state_dict(), restored.state_dict()
+    assert_same_tensors(saved["loss"], loaded["loss"])  # networks, target critic, ε, coeffs
+    for optim in ("actor_optim", "critic_optim"):
+        assert saved[optim]["state"]  # the optimisers have stepped
+        assert_same_tensors(saved[optim], loaded[optim])
+    assert saved["threshold"] == loaded["threshold"]
+    assert (restored.iteration, restored.frames, restored.episodes) == (2, 30, 6)
+    assert OmegaConf.to_container(restored.cfg) == OmegaConf.to_container(run.cfg)
+    # the restored actor is the trained one (its parameters are the loss's)
+    observation = data.select(("agents", "observation"))
+    torch.testing.assert_close(
+        restored.actor(observation.clone())["agents", "logits"],
+        run.actor(observation.clone())["agents", "logits"],
+    )
+    assert restored.collector is None  # analysis needs none
+
+
+def test_restore_to_resume_restores_the_rng_and_checks_the_config(tmp_path):
+    cfg = tiny_config()
+    run = build(cfg)
+    run.update(collect(run, 1)[0])
+    path = run.save(tmp_path / "last.pt")
+    rng = torch.get_rng_state()
+    torch.manual_seed(123)
+    resumed = restore(path, tiny_config("collector.iterations=3", "eval.interval=0"))
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert resumed.iteration == 1 and resumed.cfg.collector.iterations == 3
+    with pytest.raises(ConfigError, match=r"task.max_steps=5 \(requested 6\), "
+                                          r"task.n_agents=2 \(requested 3\); resume with"):
+        restore(path, tiny_config("task.n_agents=3", "task.max_steps=6"))
+    with pytest.raises(ConfigError, match=r"collector.iterations=1 is not beyond the "
+                                          r"checkpoint's iteration 1"):
+        restore(path, tiny_config("collector.iterations=1"))
+
+
+def test_paths_that_hold_no_checkpoint_say_so(tmp_path):
+    (tmp_path / "notes.pt").write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match="notes.pt is not a checkpoint"):
+        restore(tmp_path / "notes.pt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "weights.pt")
+    with pytest.raises(CheckpointError, match="not a training checkpoint: it holds no loss"):
+        restore(tmp_path / "weights.pt")
+    with pytest.raises(FileNotFoundError, match="no such checkpoint file or run directory"):
+        restore(tmp_path / "missing.pt")
+    with pytest.raises(CheckpointError, match="holds no checkpoint"):
+        find_checkpoint(tmp_path)
