@@ -1,5 +1,7 @@
 """Training plumbing shared by the examples: one way to build and restore a run
-(:func:`build`, :func:`restore`), its config, update step, metrics, logs and checkpoints."""
+(:func:`build`, :func:`restore`), its config (schema, checks, earlier layouts), the update
+step, metrics, logs and checkpoints. Imports flow one way: analysis uses training, never the
+reverse."""
 from torchrl_prd.training.builders import (
     critic_minibatches,
     env_dims,
@@ -22,13 +24,7 @@ from torchrl_prd.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from torchrl_prd.training.config import (
-    check_resume,
-    ConfigError,
-    TrainingConfig,
-    upgrade_config,
-    validate_config,
-)
+from torchrl_prd.training.config import check_resume, ConfigError, upgrade_config, validate_config
 from torchrl_prd.training.logs import make_logger
 from torchrl_prd.training.metrics import (
     attention_recovery,
@@ -39,6 +35,7 @@ from torchrl_prd.training.metrics import (
     relevant_set_precision_recall,
 )
 from torchrl_prd.training.run import build, restore, stored_config, TrainingRun
+from torchrl_prd.training.schema import TrainingConfig
 from torchrl_prd.training.update import (
     fit_critic,
     make_optimizers,

@@ -27,7 +27,8 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
-from torchrl_prd.training.config import config_keys, ConfigError, unknown_key_message
+from torchrl_prd.training.config import ConfigError, unknown_key_message
+from torchrl_prd.training.schema import option_names
 
 __all__ = [
     "config_error_line",
@@ -77,7 +78,7 @@ def config_error_line(err: BaseException) -> str:
                          message, re.DOTALL):
         return f"{match[1]} has no default choice to override: write {match[2]}"
     if match := re.match(r"Could not override '(.+)'\.", message):
-        return unknown_key_message(match[1], config_keys("prd"))  # the PRD family's: all keys
+        return unknown_key_message(match[1], option_names("prd"))  # the PRD family's: all
     if match := re.match(r"Could not append to config\. An item is already at '(.+)'", message):
         return f"+{match[1]}: {match[1]} is already an option; set it without the +"
     first_paragraph = message.split("\n\n")[0]

@@ -1,4 +1,4 @@
-"""The training config: its options (one schema), earlier layouts read back, and its checks.
+"""The training config: its checks, and configs of earlier layouts read back.
 
 A config has one section per reader (``conf/prd_ac.yaml``): ``task`` (the environment),
 ``collector``, ``model`` (the networks), ``algorithm`` (the loss, its value estimator, ε schedule
@@ -6,31 +6,30 @@ and target critic), ``optim`` (optimisers and the per-batch update), ``eval``, `
 ``logger``. A name means one thing everywhere: ``gae_lambda`` is the λ of PRD's advantages,
 ``critic_lambda`` the λ of every critic's TD(λ) targets, ``gamma`` the discount of both.
 
-:func:`validate_config` rejects an unknown or missing option (naming the closest valid ones)
-and an impossible value before anything is built; :func:`upgrade_config` reads a config saved
-by an earlier version in today's layout.
+:func:`validate_config` rejects an unknown, missing or mistyped option (against the schema
+of :mod:`~torchrl_prd.training.schema`, naming the closest valid options) and an impossible
+value before anything is built; :func:`upgrade_config` reads a config saved by an earlier
+version in today's layout; :func:`check_resume` says whether a config continues a checkpoint's
+run.
 """
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import typing
 import warnings
-from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_prd.envs import TASKS
 from torchrl_prd.objectives import PRD_MODES
+from torchrl_prd.training.schema import OPTIONAL, option_types, PRD_ONLY_KEYS
 
 __all__ = [
     "ConfigError",
     "LOSSES",
     "RESUME_MAY_CHANGE",
-    "TrainingConfig",
     "check_resume",
-    "config_keys",
     "unknown_key_message",
     "upgrade_config",
     "validate_config",
@@ -41,156 +40,6 @@ LOSSES = ("prd", "coma", "coma_indiv")
 
 class ConfigError(ValueError):
     """A training option that is unknown, missing, or has an impossible value."""
-
-
-# --- the schema: every option, with its type -------------------------------------------------
-@dataclass
-class TaskConfig:
-    name: str  # a task of torchrl_prd.envs.TASKS
-    n_agents: int
-    max_steps: int  # the time limit (a truncation)
-    kwargs: dict  # extra scenario arguments, free-form
-
-
-@dataclass
-class CollectorConfig:
-    num_envs: int  # vectorised envs per worker: episodes per iteration
-    num_workers: int
-    iterations: int  # collected batches, one update each
-
-
-@dataclass
-class PRDCriticConfig:
-    embed_dim: int
-    hidden_dim: Optional[int]
-    null_attention: bool
-    qk_norm: bool
-    center_queries: bool
-
-
-@dataclass
-class COMACriticConfig:
-    num_cells: list[int]
-
-
-@dataclass
-class ModelConfig:
-    actor_cells: list[int]
-    prd_critic: PRDCriticConfig
-    coma_critic: COMACriticConfig
-
-
-@dataclass
-class AlgorithmConfig:
-    """What every algorithm's loss, value estimator and target critic read."""
-
-    name: str  # the label of runs and logs
-    loss: str  # the LossModule: one of LOSSES
-    gamma: float
-    critic_lambda: float  # λ of the critic's TD(λ) targets
-    entropy_coeff: float
-    critic_coeff: float
-    epochs: int  # optimisation passes over each batch
-    target_update_tau: Optional[float]  # soft-update rate of a target critic; None: none
-
-
-@dataclass
-class ThresholdScheduleConfig:
-    start: float
-    end: float
-    episodes: int
-    per_agent: bool  # start and end are fractions of uniform attention, ε = c / M
-
-
-@dataclass
-class PRDAlgorithmConfig(AlgorithmConfig):
-    """The PRD family's options on top of every algorithm's (``algorithm.loss: prd``)."""
-
-    mode: str  # the credit gate: one of PRD_MODES
-    keep_own_stream: bool
-    team_reward: bool
-    gae_lambda: float  # λ of the pairwise GAE advantages
-    clip_epsilon: Optional[float]
-    relevance_threshold: ThresholdScheduleConfig
-
-
-@dataclass
-class OptimConfig:
-    actor_lr: float
-    critic_lr: float
-    max_grad_norm: float
-    critic_minibatch_episodes: int  # episodes per critic-only step; 0: none
-
-
-@dataclass
-class EvalConfig:
-    interval: int
-    episodes: int
-
-
-@dataclass
-class CheckpointConfig:
-    interval: int
-    dir: str
-
-
-@dataclass
-class LoggerConfig:
-    backend: str
-    project: Optional[str] = None  # W&B only
-    offline: Optional[bool] = None  # W&B only
-
-
-@dataclass
-class TrainingConfig:
-    """The whole config of ``examples/prd_ac.py`` (fields with a default may be left out)."""
-
-    seed: int
-    device: str
-    task: TaskConfig
-    collector: CollectorConfig
-    model: ModelConfig
-    algorithm: AlgorithmConfig  # PRDAlgorithmConfig for the PRD family
-    optim: OptimConfig
-    eval: EvalConfig
-    checkpoint: CheckpointConfig
-    logger: LoggerConfig
-    resume: Optional[str]
-    progress_bar: bool
-
-
-def _schema_of(schema: type, section: Any) -> type:
-    # the algorithm section's options depend on its loss
-    if schema is AlgorithmConfig and isinstance(section, dict) and section.get("loss") == "prd":
-        return PRDAlgorithmConfig
-    return schema
-
-
-def config_keys(loss: str = "prd") -> list[str]:
-    """Every option's dotted name for a config whose ``algorithm.loss`` is ``loss``."""
-    return sorted(_leaf_types(TrainingConfig, {"algorithm": {"loss": loss}}))
-
-
-def _leaf_types(schema: type, cfg: Any, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for name, kind in typing.get_type_hints(schema).items():
-        sub = cfg.get(name) if isinstance(cfg, dict) else None
-        if dataclasses.is_dataclass(kind):
-            out.update(_leaf_types(_schema_of(kind, sub), sub, f"{prefix}{name}."))
-        else:
-            out[f"{prefix}{name}"] = kind
-    return out
-
-
-def _optional_keys(schema: type, prefix: str = "") -> set[str]:
-    keys = set()
-    for field in dataclasses.fields(schema):
-        kind = typing.get_type_hints(schema)[field.name]
-        if dataclasses.is_dataclass(kind):
-            keys |= _optional_keys(kind, f"{prefix}{field.name}.")
-        elif field.default is not dataclasses.MISSING:
-            keys.add(f"{prefix}{field.name}")
-    return keys
 
 
 def _flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
@@ -227,19 +76,19 @@ def _close_names(name: str, keys: list[str]) -> list[str]:
     return [key for match in matches for key in by_name[match]][:3]
 
 
-def _check_keys(tree: dict) -> None:
-    leaf_types = _leaf_types(TrainingConfig, tree)
-    valid = sorted(leaf_types)
-    flat = _flatten(tree)
-    unknown = [k for k in flat if k not in leaf_types]
+def _check_options(tree: dict) -> None:
+    types = option_types(tree)
+    valid = sorted(types)
+    given = _flatten(tree)
+    unknown = [name for name in given if name not in types]
     if unknown:
         raise ConfigError(unknown_key_message(unknown[0], valid))
-    missing = [k for k in valid if k not in flat and k not in _optional_keys(TrainingConfig)]
+    missing = [name for name in valid if name not in given and name not in OPTIONAL]
     if missing:
         raise ConfigError(f"missing option(s): {', '.join(missing)}")
-    for key, value in flat.items():
-        if not _has_type(value, leaf_types[key]):
-            raise ConfigError(f"{key} must be {_type_name(leaf_types[key])}, got {value!r}")
+    for name, value in given.items():
+        if not _has_type(value, types[name]):
+            raise ConfigError(f"{name} must be {_type_name(types[name])}, got {value!r}")
 
 
 def _has_type(value: Any, kind: Any) -> bool:
@@ -285,12 +134,7 @@ ADDED_SINCE = {
     "algorithm.keep_own_stream": False,
     "algorithm.relevance_threshold.per_agent": False,
 }
-# COMA's configs used to inherit these from PRD-AC's, unused
-PRD_ONLY_KEYS = tuple(
-    f"algorithm.{f.name}"
-    for f in dataclasses.fields(PRDAlgorithmConfig)
-    if f.name not in {g.name for g in dataclasses.fields(AlgorithmConfig)}
-)
+_ABSENT = object()
 
 
 def _pop(tree: dict, key: str) -> Any:
@@ -298,14 +142,14 @@ def _pop(tree: dict, key: str) -> Any:
     for part in parents:
         tree = tree.get(part)
         if not isinstance(tree, dict):
-            return dataclasses.MISSING
-    return tree.pop(leaf, dataclasses.MISSING)
+            return _ABSENT
+    return tree.pop(leaf, _ABSENT)
 
 
 def _get(tree: dict, key: str) -> Any:
     for part in key.split("."):
         if not isinstance(tree, dict) or part not in tree:
-            return dataclasses.MISSING
+            return _ABSENT
         tree = tree[part]
     return tree
 
@@ -332,9 +176,9 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
     legacy = isinstance(tree.get("loss"), dict) or "critic_embed_dim" in (tree.get("model") or {})
     for old, new in MOVED.items():
         value = _pop(tree, old)
-        if value is dataclasses.MISSING:
+        if value is _ABSENT:
             continue
-        if _get(tree, new) is not dataclasses.MISSING:
+        if _get(tree, new) is not _ABSENT:
             raise ConfigError(f"{old} is now {new}: set only {new}")
         _set(tree, new, value)
         if old == "model.critic_hidden_dim":
@@ -351,7 +195,7 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
             parent = key.rpartition(".")[0]
             if key in PRD_ONLY_KEYS and (algorithm or {}).get("loss") != "prd":
                 continue
-            if isinstance(_get(tree, parent), dict) and _get(tree, key) is dataclasses.MISSING:
+            if isinstance(_get(tree, parent), dict) and _get(tree, key) is _ABSENT:
                 _set(tree, key, value)
     if warn and moved:
         warnings.warn(
@@ -385,7 +229,7 @@ def validate_config(cfg: DictConfig) -> DictConfig:
     loss = OmegaConf.select(cfg, "algorithm.loss")
     if loss not in LOSSES:
         raise ConfigError(f"algorithm.loss={loss!r} is unknown; available: {list(LOSSES)}")
-    _check_keys(OmegaConf.to_container(cfg, resolve=True))
+    _check_options(OmegaConf.to_container(cfg, resolve=True))
     algo = cfg.algorithm
     if cfg.task.name not in TASKS:
         raise ConfigError(f"task.name={cfg.task.name!r} is unknown; available: {sorted(TASKS)}")
