@@ -16,6 +16,7 @@ from torchrl_prd.training.builders import (
 )
 from torchrl_prd.training.checkpoint import (
     CheckpointError,
+    CheckpointNotFoundError,
     find_checkpoint,
     load_checkpoint,
     rng_state,
@@ -49,6 +50,7 @@ __all__ = [
     "build",
     "check_resume",
     "CheckpointError",
+    "CheckpointNotFoundError",
     "ConfigError",
     "critic_minibatches",
     "env_dims",
