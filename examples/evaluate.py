@@ -14,72 +14,35 @@ relevant sets, ``w_ij > ε`` at the run's ε, as arrows i -> j (agent i credited
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import LossModule
 
 from torchrl_prd.envs import task_info_keys, write_gif
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
+    CheckpointError,
+    ConfigError,
     episode_metrics,
-    load_checkpoint,
-    make_actor,
-    make_loss,
+    find_checkpoint,
     make_task_env,
+    restore,
+    TrainingRun,
 )
 
 
-class LoadedRun(NamedTuple):
-    cfg: DictConfig
-    actor: torch.nn.Module
-    loss: LossModule
-    checkpoint: Path
-    episodes: int  # trained for
+def load_run(path: str | Path) -> tuple[TrainingRun, Path]:
+    """The run saved at ``path`` (a checkpoint, or a run directory: its latest checkpoint),
+    rebuilt from its stored config, and the checkpoint it was read from.
 
-
-def load_run(path: str | Path) -> LoadedRun:
-    """The trained actor and loss of a run directory or checkpoint file, and the run's config.
-
-    A run directory gives its ``checkpoints/last.pt``, or the latest ``iterationN.pt`` of an
-    interrupted run. Raises ``FileNotFoundError`` / ``ValueError`` with a one-line message.
+    Raises :class:`~torchrl_prd.training.CheckpointError` with a one-line message.
     """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such run directory or checkpoint file")
-    checkpoint = path
-    if path.is_dir():
-        saved = sorted(
-            (path / "checkpoints").glob("iteration*.pt"),
-            key=lambda p: int(re.sub(r"\D", "", p.stem) or 0),
-        )
-        candidates = [path / "checkpoints" / "last.pt", *reversed(saved)]
-        checkpoint = next((p for p in candidates if p.is_file()), None)
-        if checkpoint is None:
-            raise FileNotFoundError(
-                f"{path}: no checkpoint in this run directory (looked for "
-                "checkpoints/last.pt and checkpoints/iteration*.pt)"
-            )
-    try:
-        state = load_checkpoint(checkpoint)
-    except Exception as err:  # torch.load fails in many ways on a file it cannot read
-        raise ValueError(f"{checkpoint}: not a checkpoint file ({type(err).__name__})") from None
-    if not isinstance(state, dict) or not {"loss", "config"} <= state.keys():
-        raise ValueError(
-            f"{checkpoint}: not a checkpoint of examples/prd_ac.py (no 'loss' and 'config' in it)"
-        )
-    cfg = OmegaConf.create(state["config"])
-    env = make_task_env(cfg, num_envs=1, seed=None)  # for the sizes the networks are built with
-    actor = make_actor(cfg, env)
-    loss = make_loss(cfg, env, actor)
-    loss.load_state_dict(state["loss"])  # the actor's parameters live in the loss
-    return LoadedRun(cfg, actor, loss, checkpoint, int(state.get("episodes", 0)))
+    checkpoint = find_checkpoint(path)
+    return restore(checkpoint), checkpoint
 
 
 @torch.no_grad()
@@ -128,8 +91,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> dict[str, float]:
     args = parse_args(argv)
     try:
-        run = load_run(args.run)
-    except (FileNotFoundError, ValueError) as err:
+        run, checkpoint = load_run(args.run)
+    except (CheckpointError, ConfigError) as err:
         raise SystemExit(f"evaluate.py: error: {err}") from None
     cfg, max_steps = run.cfg, run.cfg.task.max_steps
     torch.manual_seed(args.seed)
@@ -152,7 +115,7 @@ def main(argv=None) -> dict[str, float]:
     how = "stochastic" if args.stochastic else "deterministic"
     print(
         f"{cfg.task.name} (M = {cfg.task.n_agents}) {cfg.algorithm.name} seed {cfg.seed}: "
-        f"{run.checkpoint} after {run.episodes} training episodes"
+        f"{checkpoint} after {run.episodes} training episodes"
     )
     print(f"{args.episodes} {how} episodes of {max_steps} steps")
     print(f"  team reward per episode  {metrics['eval/episode_reward']:.4f} "

@@ -60,18 +60,19 @@ def test_evaluate_prints_metrics_and_writes_the_gif(evaluate, run_dir, tmp_path,
 
 
 def test_the_checkpoint_actor_is_loaded(evaluate, run_dir):
-    run = evaluate.load_run(run_dir)
+    run, checkpoint = evaluate.load_run(run_dir)
     saved = load_checkpoint(run_dir / "checkpoints" / "last.pt")["loss"]
     for name, value in run.actor.state_dict().items():
         assert torch.equal(value, saved[f"actor_network_params.{name}"]), name
-    assert run.checkpoint == run_dir / "checkpoints" / "last.pt" and run.episodes == 6
+    # the final state (iteration2.pt and last.pt hold the same one)
+    assert checkpoint.parent == run_dir / "checkpoints" and run.episodes == 6
     # an interrupted run (no last.pt) falls back to its latest iteration
     interrupted = run_dir.parent / "interrupted"
     (interrupted / "checkpoints").mkdir(parents=True)
     for iteration in (2, 10, 9):
         save_checkpoint(interrupted / "checkpoints" / f"iteration{iteration}.pt",
                         **load_checkpoint(run_dir / "checkpoints" / "last.pt"))
-    assert evaluate.load_run(interrupted).checkpoint.name == "iteration10.pt"
+    assert evaluate.load_run(interrupted)[1].name == "iteration10.pt"
 
 
 def test_gif_frames_show_the_critics_relevant_sets(evaluate, run_dir, tmp_path):
@@ -80,7 +81,7 @@ def test_gif_frames_show_the_critics_relevant_sets(evaluate, run_dir, tmp_path):
     with Image.open(gif) as frames:
         first = np.asarray(frames.convert("RGB"), dtype=int)
     # the reset state evaluate.py saw, drawn with and without the relevant sets w_ij > ε
-    run = evaluate.load_run(run_dir)
+    run, _ = evaluate.load_run(run_dir)
     torch.manual_seed(0)
     env = make_task_env(run.cfg, num_envs=2, seed=0)
     state = env.reset()
@@ -116,10 +117,10 @@ def test_bad_paths_fail_in_one_line(evaluate, run_dir, tmp_path):
     torch.save({"weight": torch.zeros(2)}, foreign)
     (tmp_path / "empty_run").mkdir()
     cases = {
-        tmp_path / "missing": "no such run directory or checkpoint file",
-        tmp_path / "empty_run": "no checkpoint in this run directory",
-        not_a_checkpoint: "not a checkpoint file",
-        foreign: "not a checkpoint of examples/prd_ac.py",
+        tmp_path / "missing": "no such checkpoint file or run directory",
+        tmp_path / "empty_run": "holds no checkpoint",
+        not_a_checkpoint: "is not a checkpoint",
+        foreign: "is not a training checkpoint",
     }
     for path, message in cases.items():
         with pytest.raises(SystemExit) as exit_info:
@@ -129,3 +130,21 @@ def test_bad_paths_fail_in_one_line(evaluate, run_dir, tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         evaluate.main([str(run_dir), "--episodes", "2", "--env-index", "2"])
     assert exit_info.value.code == 2  # argparse's usage error
+
+
+def test_load_policy_gives_the_trained_actor_ready_to_act(run_dir):
+    from torchrl_prd import load_policy
+    from torchrl_prd.envs import make_env
+    from torchrl_prd.training import stored_config
+
+    actor = load_policy(run_dir)
+    saved = load_checkpoint(run_dir / "checkpoints" / "last.pt")["loss"]
+    for name, value in actor.state_dict().items():
+        assert torch.equal(value, saved[f"actor_network_params.{name}"]), name
+    task = stored_config(run_dir / "checkpoints" / "last.pt").task
+    env = make_env(task.name, num_envs=3, max_steps=task.max_steps, seed=0,
+                   n_agents=task.n_agents, **task.kwargs)
+    data = env.rollout(task.max_steps, actor)
+    assert data["agents", "action"].shape == (3, task.max_steps, task.n_agents)
+    with pytest.raises(ValueError, match="no such checkpoint file or run directory"):
+        load_policy(run_dir / "missing")

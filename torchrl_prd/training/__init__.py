@@ -35,7 +35,7 @@ from torchrl_prd.training.metrics import (
     relevance_metrics,
     relevant_set_precision_recall,
 )
-from torchrl_prd.training.run import build, restore, stored_config, TrainingRun
+from torchrl_prd.training.run import build, load_policy, restore, stored_config, TrainingRun
 from torchrl_prd.training.schema import TrainingConfig
 from torchrl_prd.training.update import (
     fit_critic,
@@ -57,6 +57,7 @@ __all__ = [
     "episode_metrics",
     "evaluate",
     "find_checkpoint",
+    "load_policy",
     "fit_critic",
     "flat_hparams",
     "frames_per_batch",

@@ -216,3 +216,14 @@ def restore(
         same_backend = stored.logger.backend == cfg.logger.backend
         run.logger_state = state.get("logger") if same_backend else None
     return run
+
+
+def load_policy(path: str | Path, *, device: str | None = None) -> ProbabilisticActor:
+    """The trained policy of a checkpoint or run directory (its latest checkpoint): the
+    TorchRL actor ``build`` made, with the saved parameters, ready to act on the task's env
+    (``make_env(cfg.task.name, ...)`` with the run's task arguments; :func:`stored_config`
+    gives them).
+
+    Raises :class:`~torchrl_prd.training.CheckpointError` with a one-line message.
+    """
+    return restore(path, device=device).actor
