@@ -26,10 +26,10 @@ model:                    # the networks (make_actor, make_loss's critic)
   prd_critic:
     embed_dim: 128        # embeddings, keys, queries and values (paper: 128)
     hidden_dim: null      # null: the paper's linear output layer; N: an MLP with N hidden units
-    null_attention: false # true: a null slot in each column's softmax (a stream may attend to nobody)
+    null_attention: true  # a null slot in each column's normaliser (a stream may attend to nobody)
     qk_norm: true         # LayerNorm on keys and queries: no saturation onto one agent
     center_queries: true  # queries minus their mean over agents: no score shared by every column
-    normalizer: softmax   # softmax | entmax15 | sparsemax (sparse: exact zeros in W)
+    normalizer: entmax15  # entmax15 | sparsemax (sparse: exact zeros in W) | softmax (paper)
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
 

@@ -9,6 +9,7 @@ from tensordict.nn import TensorDictModule
 from torchrl_prd import PRDCritic
 
 M, OBS, A = 4, 6, 5
+PAPER = dict(normalizer="softmax", null_attention=False)  # the paper's attention
 
 
 def critic_input(batch, seed=0, group="agents"):
@@ -42,9 +43,9 @@ def naive_values(net, obs, action, probs):
     return out
 
 
-def null_critic(**kwargs):
+def null_critic(normalizer="softmax", **kwargs):
     """A critic with a null slot whose parameters are not at their (zero) initialisation."""
-    critic = PRDCritic(M, OBS, A, null_attention=True, **kwargs)
+    critic = PRDCritic(M, OBS, A, null_attention=True, normalizer=normalizer, **kwargs)
     with torch.no_grad():
         for name in ("null_key", "null_value"):
             getattr(critic.module, name).normal_()
@@ -62,7 +63,7 @@ def test_is_a_tensordict_module_with_paper_keys():
 
 @pytest.mark.parametrize("batch", [(), (7,), (2, 7), (2, 3, 7)])
 def test_shapes_and_columns_sum_to_one(batch):
-    td = PRDCritic(M, OBS, A)(critic_input(batch))
+    td = PRDCritic(M, OBS, A, **PAPER)(critic_input(batch))
     value = td["agents", "pairwise_value"]
     weight = td["agents", "attention_weight"]
     assert value.shape == (*batch, M, M, 1)
@@ -71,14 +72,16 @@ def test_shapes_and_columns_sum_to_one(batch):
     assert not torch.allclose(weight.sum(-1), torch.ones(*batch, M))  # rows do not
 
 
+@pytest.mark.parametrize("normalizer", ["softmax", "entmax15"])
 @pytest.mark.parametrize("null_attention", [False, True])
 @pytest.mark.parametrize("hidden_dim", [128, None])
-def test_value_row_i_independent_of_action_i(hidden_dim, null_attention):
+def test_value_row_i_independent_of_action_i(hidden_dim, null_attention, normalizer):
     torch.manual_seed(0)
     if null_attention:
-        critic = null_critic(hidden_dim=hidden_dim)
+        critic = null_critic(normalizer, hidden_dim=hidden_dim)
     else:
-        critic = PRDCritic(M, OBS, A, hidden_dim=hidden_dim)
+        critic = PRDCritic(M, OBS, A, hidden_dim=hidden_dim, null_attention=False,
+                           normalizer=normalizer)
     td = critic_input((3, 5))
     base = critic(td.clone())["agents", "pairwise_value"]
     for i in range(M):
@@ -91,14 +94,16 @@ def test_value_row_i_independent_of_action_i(hidden_dim, null_attention):
         assert (value[..., others, :, :] - base[..., others, :, :]).abs().max() > 1e-6
 
 
+@pytest.mark.parametrize("normalizer", ["softmax", "entmax15"])
 @pytest.mark.parametrize("null_attention", [False, True])
 @pytest.mark.parametrize("hidden_dim", [16, None])
-def test_matches_naive_materialised_formulation(hidden_dim, null_attention):
+def test_matches_naive_materialised_formulation(hidden_dim, null_attention, normalizer):
     torch.manual_seed(1)
     if null_attention:
-        critic = null_critic(embed_dim=16, hidden_dim=hidden_dim)
+        critic = null_critic(normalizer, embed_dim=16, hidden_dim=hidden_dim)
     else:
-        critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=hidden_dim)
+        critic = PRDCritic(M, OBS, A, embed_dim=16, hidden_dim=hidden_dim,
+                           null_attention=False, normalizer=normalizer)
     td = critic_input((2, 3))
     out = critic(td.clone())["agents", "pairwise_value"]
     a = td["agents"]
@@ -214,7 +219,7 @@ def test_centred_queries_leave_no_preference_shared_by_every_column():
     td = critic_input((5,))
     for centred in (False, True):
         torch.manual_seed(6)
-        critic = PRDCritic(M, OBS, A, center_queries=centred)
+        critic = PRDCritic(M, OBS, A, center_queries=centred, **PAPER)  # log w needs w > 0
         weight = critic(td.clone())["agents", "attention_weight"]  # [5, M(k), M(j)]
         per_agent = weight.log().sum(-1)  # Σ_j log w_kj, [5, M(k)]
         spread = (per_agent - per_agent.mean(-1, keepdim=True)).abs().max()
@@ -265,3 +270,13 @@ def test_softmax_keeps_every_agent_where_sparse_normalizers_do_not():
 def test_unknown_normalizer_is_named():
     with pytest.raises(ValueError, match="normalizer must be one of .*'softmaxx'"):
         PRDCritic(M, OBS, A, normalizer="softmaxx")
+
+
+def test_defaults_are_the_measured_critic_entmax_with_a_null_slot():
+    critic = PRDCritic(M, OBS, A)
+    net = critic.module
+    assert net.normalizer == "entmax15" and net.null_key is not None
+    td = critic(critic_input((6,)))
+    _, null = net._attention(net.state_embed(td["agents", "observation"]))
+    torch.testing.assert_close(td["agents", "attention_weight"].sum(-2) + null[..., 0, :],
+                               torch.ones(6, M))

@@ -39,15 +39,14 @@ def train():
 def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, monkeypatch):
     """3 840 episodes on paired agents (M = 8): each stream's attention finds the partner.
 
-    Seeds 0-4 of this run ended at precision 0.72-0.77, recall 1.00 and influencer mass
-    0.92-0.96 (docs/results.md). Precision 0.85 is reached only with the plain dot-product
-    attention (0.90 ± 0.02), which collapses onto single agents on factory and social dilemma.
+    Seeds 0-4 of this run (1.5-entmax with the null slot) ended at precision 0.83-0.86,
+    recall 0.995-0.998 and influencer mass 0.95-0.96 (docs/results.md).
     """
     monkeypatch.chdir(tmp_path)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("prd_ac", overrides=["+task=paired_agents", "task.n_agents=8", *CPU_SCALE])
     train(cfg)
-    assert final_mean(tmp_path, "train/relevance/precision") >= 0.7
+    assert final_mean(tmp_path, "train/relevance/precision") >= 0.8
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.95
     assert final_mean(tmp_path, "train/relevance/influencer_mass") >= 0.9
     assert final_mean(tmp_path, "train/value_out_of_range") < 0.05

@@ -4,8 +4,10 @@ For every agent ``k`` the critic embeds its local observation ``e_k``, forms a k
 query ``q_k``, and one value per action input: ``u_k^act = f([e_k, onehot(a_k)])`` and
 ``u_k^pol = f([e_k, π_k])``. Reward agent ``j`` attends over all agents with
 
-    w_kj = softmax_k( q_j · κ_k / sqrt(d) )            (each column j sums to 1)
+    w_kj = normalize_k( q_j · κ_k / sqrt(d) )          (each column j sums to 1)
 
+where ``normalize`` is the paper's softmax or, by default, the sparse 1.5-entmax (``normalizer``;
+it gives exact zeros, so the relevant set ``w_ij > ε`` does not hinge on how small ε is), and
 (by default keys and queries are layer-normalised, ``qk_norm``, and the queries centred over
 agents, ``center_queries``, so that the softmax neither saturates onto one agent for good nor
 lets one agent win every column whatever the query), and the value of agent j's reward stream
@@ -20,17 +22,21 @@ the paper's critic computed in O(M²·d) memory; the research code materialises 
 output per i, a ``[*, M, M, M, d]`` tensor. ``V_ij`` is independent of ``a_i`` by construction:
 row i only sees ``u_i`` through ``u_i^pol``.
 
-Attending to nobody (``null_attention=True``). A softmax over agents must put each column's
+Attending to nobody (``null_attention=True``, the default). A normaliser over agents must put each column's
 mass on some agent, so a stream that no agent influences (a constant reward) still lands in
 someone's relevant set. The null slot is a key ``κ_0``, a value ``u_0`` and a logit offset
 ``b_0``, all learned and belonging to no agent:
 
-    w_kj = softmax over {agents k, null}( q_j · κ_k / sqrt(d);  q_j · κ_0 / sqrt(d) + b_0 )
+    w_kj = normalize over {agents k, null}( q_j · κ_k / sqrt(d);  q_j · κ_0 / sqrt(d) + b_0 )
     h_ij = Σ_k w_kj u_k^act + w_0j u_0 + w_ij (u_i^pol − u_i^act)
 
 ``attention_weight`` keeps its ``[*B, M, M]`` agents-only layout, so its columns sum to
 ``1 − w_0j`` (the share of stream j that no agent's state explains). ``u_0`` carries no action,
 so ``V_ij`` stays independent of ``a_i`` and the cost stays O(M²·d).
+
+The defaults (1.5-entmax with the null slot, layer-normalised keys and queries, centred
+queries) are the measured winners of ``docs/results.md``; ``normalizer="softmax",
+null_attention=False, qk_norm=False, center_queries=False`` is the paper's critic.
 """
 from __future__ import annotations
 
@@ -63,14 +69,14 @@ class PRDCriticNet(nn.Module):
             ``nn.LeakyReLU``.
         pair_chunk_elements (int): most elements of the per-pair hidden layer built at once.
         null_attention (bool): add the null slot (module docstring): columns of W then sum to
-            ``1 − w_0j`` instead of 1. Defaults to ``False``.
+            ``1 − w_0j`` instead of 1. Defaults to ``True``.
         qk_norm (bool): layer-normalise keys and queries before their dot product. Defaults
             to ``True``.
         center_queries (bool): subtract the mean query over agents before the dot product.
             Defaults to ``True``.
-        normalizer (str): how a column's scores become weights: ``"softmax"`` (default, the
-            paper), or the sparse ``"entmax15"`` / ``"sparsemax"`` (``entmax`` package), which
-            give exact zeros, so ``w_ij > ε`` does not hinge on how small ε is.
+        normalizer (str): how a column's scores become weights: the sparse ``"entmax15"``
+            (default) or ``"sparsemax"`` (``entmax`` package), which give exact zeros, or
+            ``"softmax"`` (the paper).
     """
 
     def __init__(
@@ -83,10 +89,10 @@ class PRDCriticNet(nn.Module):
         hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
-        null_attention: bool = False,
+        null_attention: bool = True,
         qk_norm: bool = True,
         center_queries: bool = True,
-        normalizer: str = "softmax",
+        normalizer: str = "entmax15",
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -306,7 +312,7 @@ class PRDCritic(TensorDictModule):
             (bounds memory on large batches).
         null_attention (bool): a learned null slot in every column's softmax, so that a stream
             can attend to nobody; ``attention_weight``'s columns then sum to ``1 − w_0j``.
-            Defaults to ``False`` (see ``docs/results.md`` for the measurements behind it).
+            Defaults to ``True`` (see ``docs/results.md`` for the measurements behind it).
         qk_norm (bool): layer-normalise keys and queries, which keeps the attention logits at
             the scale of LayerNorm's learned gain (at most ``sqrt(d)`` at unit gain). Without it, at the paper's critic learning rate, the softmax can
             saturate onto one agent for every column (seen on ``factory``), after which no
@@ -316,8 +322,9 @@ class PRDCritic(TensorDictModule):
             one agent win every column whatever the query (seen on ``social_dilemma`` even
             with ``qk_norm``); agent k's scores sum to 0 over the columns. Defaults to
             ``True``.
-        normalizer (str): ``"softmax"`` (default), ``"entmax15"`` or ``"sparsemax"``: sparse
-            normalisers put exact zeros in W, so a relevant set is read without tuning ε.
+        normalizer (str): ``"entmax15"`` (default), ``"sparsemax"`` or ``"softmax"`` (the
+            paper): sparse normalisers put exact zeros in W, so a relevant set is read without
+            tuning ε; a stream whose agents all drop out of the support gives them no credit.
         group (str): the agent group key. Defaults to ``"agents"``.
 
     Examples:
@@ -342,10 +349,10 @@ class PRDCritic(TensorDictModule):
         hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
         pair_chunk_elements: int = 2**20,
-        null_attention: bool = False,
+        null_attention: bool = True,
         qk_norm: bool = True,
         center_queries: bool = True,
-        normalizer: str = "softmax",
+        normalizer: str = "entmax15",
         group: str = "agents",
     ):
         net = PRDCriticNet(
