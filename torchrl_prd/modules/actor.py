@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, ProbabilisticActor
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
 __all__ = ["OwnFirstObservations", "make_prd_actor"]
 
@@ -37,28 +37,50 @@ def make_prd_actor(
     observation_dim: int,
     n_actions: int,
     *,
+    continuous_actions: bool = False,
+    action_low: float | torch.Tensor = -1.0,
+    action_high: float | torch.Tensor = 1.0,
     num_cells: tuple[int, ...] = (128, 128),
     activation_class: type[nn.Module] = nn.Tanh,
     group: str = "agents",
 ) -> ProbabilisticActor:
-    """A categorical :class:`~torchrl.modules.ProbabilisticActor` with shared parameters.
+    """The paper's actor as a :class:`~torchrl.modules.ProbabilisticActor` with shared parameters.
 
-    Reads ``(group, "observation")`` ``[*B, M, obs]``, writes ``(group, "logits")``,
-    ``(group, "action")`` ``[*B, M]`` and ``(group, "action_log_prob")``.
+    Reads ``(group, "observation")`` ``[*B, M, obs]`` and writes ``(group, "action")`` and
+    ``(group, "action_log_prob")`` ``[*B, M]``. By default a ``Categorical`` over ``n_actions``
+    actions from ``(group, "logits")``: actions ``[*B, M]``.
+
+    With ``continuous_actions=True``, ``n_actions`` is the action dimension D and the policy a
+    ``TanhNormal`` on ``[action_low, action_high]^D`` (TorchRL's usual multi-agent continuous
+    actor: the MLP's 2D outputs split into ``(group, "loc")`` and a positive
+    ``(group, "scale")`` by :class:`~tensordict.nn.NormalParamExtractor`): actions
+    ``[*B, M, D]``, log-probs summed over the D dims.
     """
+    n_outputs = 2 * n_actions if continuous_actions else n_actions
     net = nn.Sequential(
         OwnFirstObservations(n_agents),
         MLP(
             in_features=n_agents * observation_dim,
-            out_features=n_actions,
+            out_features=n_outputs,
             num_cells=list(num_cells),
             activation_class=activation_class,
         ),
     )
+    observation = [(group, "observation")]
+    if continuous_actions:
+        params = [(group, "loc"), (group, "scale")]
+        net.append(NormalParamExtractor())
+        distribution = dict(
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": action_low, "high": action_high},
+        )
+    else:
+        params = [(group, "logits")]
+        distribution = dict(distribution_class=torch.distributions.Categorical)
     return ProbabilisticActor(
-        TensorDictModule(net, in_keys=[(group, "observation")], out_keys=[(group, "logits")]),
-        in_keys=[(group, "logits")],
+        TensorDictModule(net, in_keys=observation, out_keys=params),
+        in_keys=params,
         out_keys=[(group, "action")],
-        distribution_class=torch.distributions.Categorical,
         return_log_prob=True,
+        **distribution,
     )

@@ -20,6 +20,15 @@ the paper's critic computed in O(M²·d) memory; the research code materialises 
 output per i, a ``[*, M, M, M, d]`` tensor. ``V_ij`` is independent of ``a_i`` by construction:
 row i only sees ``u_i`` through ``u_i^pol``.
 
+Continuous actions (``continuous_actions=True``). The action input is the action vector
+itself, ``u_k^act = f([e_k, a_k])``, and agent i's policy enters as its expected action,
+``u_i^pol = f([e_i, E_π[a_i]])``: the same relation ``π_i`` has to ``onehot(a_i)``, since
+``π_i = E_π[onehot(a_i)]``. f's first layer is linear in the action, so in both cases ``u_i^pol``
+is f applied to the expected pre-activation of ``u_i^act``. ``E_π[a_i]`` does not depend on
+``a_i``, so ``V_ij`` stays independent of it, and nothing else changes: the same ``[i, j]``
+layout, out_keys and O(M²·d) cost. The loss writes ``E_π[a_i]`` under the ``probs`` key (see
+:mod:`torchrl_prd.objectives.action_spaces` for how it is computed for a ``TanhNormal``).
+
 Attending to nobody (``null_attention=True``). A softmax over agents must put each column's
 mass on some agent, so a stream that no agent influences (a constant reward) still lands in
 someone's relevant set. The null slot is a key ``κ_0``, a value ``u_0`` and a logit offset
@@ -41,7 +50,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from torchrl_prd.objectives.utils import onehot_actions
+from torchrl_prd.objectives.action_spaces import CategoricalActions, ContinuousActions
 
 __all__ = ["PRDCritic", "PRDCriticNet"]
 
@@ -52,9 +61,12 @@ class PRDCriticNet(nn.Module):
     Args:
         n_agents (int): number of agents M the data must have.
         observation_dim (int): size of each agent's local observation.
-        n_actions (int): number of discrete actions A.
+        n_actions (int): number of discrete actions A, or with ``continuous_actions`` the
+            dimension D of an action vector.
 
     Keyword Args:
+        continuous_actions (bool): actions are real vectors ``[*B, M, D]`` and ``probs`` holds
+            the policy's expected action (module docstring). Defaults to ``False``.
         embed_dim (int): width d of embeddings, keys, queries and values. Defaults to 128.
         hidden_dim (int, optional): width of the output MLP's hidden layer. Defaults to 128.
             ``None`` makes the output a single linear layer, as in the paper; V_ij is then
@@ -79,6 +91,7 @@ class PRDCriticNet(nn.Module):
         observation_dim: int,
         n_actions: int,
         *,
+        continuous_actions: bool = False,
         embed_dim: int = 128,
         hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
@@ -98,6 +111,8 @@ class PRDCriticNet(nn.Module):
         self.n_agents = n_agents
         self.observation_dim = observation_dim
         self.n_actions = n_actions
+        # the one place the action space is chosen: how actions and π become critic inputs
+        self.action_space = ContinuousActions() if continuous_actions else CategoricalActions()
         # how error messages name the inputs; PRDCritic puts its tensordict keys here
         self.input_names = ("observation", "action", "probs")
         self.embed_dim = embed_dim
@@ -129,6 +144,10 @@ class PRDCriticNet(nn.Module):
             self.head = nn.Sequential(
                 nn.Linear(embed_dim, hidden_dim), activation_class(), nn.Linear(hidden_dim, 1)
             )
+
+    @property
+    def continuous_actions(self) -> bool:
+        return self.action_space.continuous
 
     def attention(self, embedding: torch.Tensor) -> torch.Tensor:
         """``W[..., k, j] = w_kj``: softmax over k (dim -2) of ``q_j · κ_k / sqrt(d)``."""
@@ -189,11 +208,13 @@ class PRDCriticNet(nn.Module):
                 f"{obs_name!r} must have shape [*B, n_agents={self.n_agents}, "
                 f"observation_dim={self.observation_dim}], got {tuple(observation.shape)}"
             )
-        action = onehot_actions(action, self.n_actions, batch_shape=batch_shape, key=action_name)
+        action = self.action_space.critic_input(
+            action, self.n_actions, batch_shape=batch_shape, key=action_name
+        )
         if probs.shape != action.shape:
             raise ValueError(
-                f"{probs_name!r} must have shape {tuple(action.shape)} (policy probabilities per "
-                f"agent), got {tuple(probs.shape)}"
+                f"{probs_name!r} must have shape {tuple(action.shape)} "
+                f"({self.action_space.policy_input_name} per agent), got {tuple(probs.shape)}"
             )
         embedding = self.state_embed(observation)  # [*B, M, d]
         weight, null_weight = self._attention(embedding)  # [*B, M(k), M(j)], [*B, 1, M(j)]
@@ -285,8 +306,10 @@ class PRDCritic(TensorDictModule):
     - ``(group, "observation")`` ``[*B, M, obs]``;
     - ``(group, "action")`` ``[*B, M]`` categorical ints, or ``[*B, M, A]`` one-hot / soft
       actions (a distribution stands in for an action not taken, e.g. at a bootstrap step);
-    - ``(group, "probs")`` ``[*B, M, A]``: the policy's probabilities. :class:`~torchrl_prd.PRDLoss`
-      writes them (detached) before calling the critic.
+      with ``continuous_actions``, float action vectors ``[*B, M, D]``;
+    - ``(group, "probs")`` ``[*B, M, A]``: the policy's probabilities, or with
+      ``continuous_actions`` its expected actions ``E_π[a]`` ``[*B, M, D]``.
+      :class:`~torchrl_prd.PRDLoss` writes them (detached) before calling the critic.
 
     Writes ``(group, "pairwise_value")`` ``[*B, M, M, 1]`` with ``[..., i, j, 0] = V_ij`` (the
     value of agent j's reward stream given every action but agent i's) and
@@ -296,9 +319,13 @@ class PRDCritic(TensorDictModule):
     Args:
         n_agents (int): number of agents M.
         observation_dim (int): size of each agent's local observation.
-        n_actions (int): number of discrete actions A.
+        n_actions (int): number of discrete actions A, or with ``continuous_actions`` the
+            dimension D of an action vector.
 
     Keyword Args:
+        continuous_actions (bool): real action vectors instead of A discrete actions; agent i's
+            policy then enters as its expected action ``E_π[a_i]`` (module docstring). Defaults
+            to ``False``.
         embed_dim (int): embedding width d (paper: 128).
         hidden_dim (int, optional): hidden width of the output MLP; ``None`` for the paper's
             single linear output layer (much cheaper per pair).
@@ -331,6 +358,14 @@ class PRDCritic(TensorDictModule):
         ...     "probs": torch.full((10, 3, 5), 0.2)}, [10, 3])}, [10])
         >>> critic(td)["agents", "pairwise_value"].shape
         torch.Size([10, 3, 3, 1])
+
+        Continuous actions (e.g. a ``TanhNormal`` policy over forces in ``[-1, 1]²``):
+
+        >>> critic = PRDCritic(n_agents=3, observation_dim=6, n_actions=2, continuous_actions=True)
+        >>> td["agents", "action"] = torch.rand(10, 3, 2) * 2 - 1
+        >>> td["agents", "probs"] = torch.zeros(10, 3, 2)  # E_π[a], written by PRDLoss
+        >>> critic(td)["agents", "pairwise_value"].shape
+        torch.Size([10, 3, 3, 1])
     """
 
     def __init__(
@@ -339,6 +374,7 @@ class PRDCritic(TensorDictModule):
         observation_dim: int,
         n_actions: int,
         *,
+        continuous_actions: bool = False,
         embed_dim: int = 128,
         hidden_dim: int | None = 128,
         activation_class: type[nn.Module] = nn.LeakyReLU,
@@ -354,6 +390,7 @@ class PRDCritic(TensorDictModule):
             n_agents,
             observation_dim,
             n_actions,
+            continuous_actions=continuous_actions,
             embed_dim=embed_dim,
             hidden_dim=hidden_dim,
             activation_class=activation_class,
@@ -384,3 +421,7 @@ class PRDCritic(TensorDictModule):
     @property
     def n_actions(self) -> int:
         return self.module.n_actions
+
+    @property
+    def continuous_actions(self) -> bool:
+        return self.module.continuous_actions

@@ -22,6 +22,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives.utils import distance_loss
 
+from torchrl_prd.objectives.action_spaces import action_space_of, distribution_class_of
 from torchrl_prd.objectives.coma_td_lambda import (
     check_action_value,
     COMA_TD_LAMBDA,
@@ -82,6 +83,13 @@ class _CounterfactualLoss(CreditAssignmentLoss):
         reduction: str | None = None,
         **kwargs,
     ) -> None:
+        if action_space_of(actor_network).continuous:
+            raise TypeError(
+                f"{type(self).__name__} needs a categorical policy: its baseline "
+                "sum_b pi_i(b) Q(s, (a^-i, b)) enumerates agent i's discrete actions, but the "
+                f"actor's distribution is {distribution_class_of(actor_network).__name__}. "
+                "For continuous actions use PRDLoss with PRDCritic(..., continuous_actions=True)."
+            )
         # the TD(λ) bootstrap uses a frozen copy, moved only by SoftUpdate / HardUpdate
         super().__init__(
             actor_network,
@@ -169,6 +177,9 @@ class COMALoss(_CounterfactualLoss):
     The shared machinery (validation, probabilities for the critic, keys, reduction) is
     :class:`~torchrl_prd.objectives.credit_assignment.CreditAssignmentLoss`'s.
 
+    COMA is discrete only: its baseline enumerates agent i's actions, so a continuous actor
+    (``TanhNormal``, ``Normal``, ...) raises a ``TypeError`` that points to :class:`PRDLoss`.
+
     Args:
         actor_network (ProbabilisticTensorDictSequential): a ``ProbabilisticActor`` with a
             ``Categorical`` over ``(group, "logits")`` writing ``(group, "action")``.
@@ -239,7 +250,8 @@ class COMAIndivLoss(_CounterfactualLoss):
     When every agent's reward is the team reward and :math:`\sum_j Q_j = Q` this is exactly
     :class:`COMALoss`'s advantage. Arguments, keys and outputs are those of :class:`COMALoss`;
     the critic is e.g. :class:`~torchrl_prd.modules.COMAIndivCritic` and the reward must be
-    per agent ``[*B, M, 1]``.
+    per agent ``[*B, M, 1]``. Like COMA it needs a categorical policy (a continuous actor
+    raises a ``TypeError``).
 
     Examples:
         >>> from torchrl_prd.modules.coma_critic import COMAIndivCritic

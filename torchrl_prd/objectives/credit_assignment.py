@@ -1,6 +1,6 @@
 r"""What the credit-assignment losses of this package share (PRD, COMA, COMA-indiv).
 
-Each loss trains one categorical policy per agent with a policy gradient
+Each loss trains one policy per agent with a policy gradient
 
 .. math::
 
@@ -14,8 +14,12 @@ counterfactual baseline). :class:`CreditAssignmentLoss` owns everything else, on
   ``loss_critic_type``, ``group``, ``reduction``; ``gamma=`` in a constructor raises);
 - input validation before any network runs: missing keys, agent count, action format, reward
   shape, NaN or infinite observations and rewards (each named with its key and index);
-- the policy's probabilities at ``s_t`` and ``s_{t+1}``, written (detached) under ``probs``
-  for the critic and the value estimator;
+- the policy's input to the critic at ``s_t`` and ``s_{t+1}``, written (detached) under
+  ``probs``: its probabilities, or for a continuous policy its expected action;
+- the action space (:mod:`~torchrl_prd.objectives.action_spaces`), read once from the actor:
+  how actions are checked and scored (log-probs of multi-dim actions sum over the action dims)
+  and how the entropy is computed (in closed form where the distribution has one, else a
+  sampled estimate, as in TorchRL's ``ClipPPOLoss``);
 - the value estimator: ``make_value_estimator`` and the forwarding of the loss's keys;
 - ``in_keys``, ``out_keys``, the actor's terms and the reduction.
 
@@ -42,13 +46,9 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import dispatch_value_estimator
 
+from torchrl_prd.objectives.action_spaces import action_space_of
 from torchrl_prd.objectives.trajectory import continues, shift_to_next, time_dim_of
-from torchrl_prd.objectives.utils import (
-    action_indices,
-    check_finite,
-    get_checked,
-    group_keys,
-)
+from torchrl_prd.objectives.utils import check_finite, get_checked, group_keys
 
 __all__ = ["CreditAssignmentLoss", "LOSS_CRITIC_TYPES", "REDUCTIONS"]
 
@@ -68,10 +68,13 @@ class CreditAssignmentLoss(LossModule):
     per-agent one).
 
     Args:
-        actor_network (ProbabilisticTensorDictSequential): a categorical policy writing
+        actor_network (ProbabilisticTensorDictSequential): a policy writing
             ``(group, "action")``, e.g. a :class:`~torchrl.modules.ProbabilisticActor` with
-            ``torch.distributions.Categorical``.
-        critic_network (TensorDictModule): the loss's critic.
+            ``torch.distributions.Categorical``, or (where the loss supports it) a continuous
+            one such as ``TanhNormal``; its ``distribution_class`` fixes the action space.
+        critic_network (TensorDictModule): the loss's critic. If it has a
+            ``continuous_actions`` attribute (:class:`~torchrl_prd.PRDCritic`), it must agree
+            with the actor.
 
     Keyword Args:
         entropy_coeff (float): entropy bonus weight :math:`c_H`, schedulable.
@@ -82,6 +85,8 @@ class CreditAssignmentLoss(LossModule):
         group (str): the agents' group key: every default ``("agents", ...)`` key moves to
             ``(group, ...)``.
         reduction (str, optional): one of :data:`REDUCTIONS`; ``None`` means ``"mean"``.
+        samples_mc_entropy (int): samples of the entropy estimate of a continuous policy
+            without a closed-form entropy (e.g. ``TanhNormal``). Defaults to 1.
     """
 
     @dataclass
@@ -92,9 +97,11 @@ class CreditAssignmentLoss(LossModule):
             observation (NestedKey): per-agent observations ``[*B, M, obs]``, validated (agent
                 count, finite values). Defaults to ``("agents", "observation")``.
             action (NestedKey): the actions taken, categorical ``[*B, M]`` or one-hot
-                ``[*B, M, A]``. Defaults to the actor's sample key, ``("agents", "action")``.
-            probs (NestedKey): where the loss writes the policy's probabilities ``[*B, M, A]``
-                (detached) at the root and under ``"next"``, for the critic and the estimator.
+                ``[*B, M, A]``, or continuous vectors ``[*B, M, D]``. Defaults to the actor's
+                sample key, ``("agents", "action")``.
+            probs (NestedKey): where the loss writes the policy's probabilities ``[*B, M, A]``,
+                or a continuous policy's expected actions ``[*B, M, D]`` (detached), at the
+                root and under ``"next"``, for the critic and the estimator.
                 Defaults to ``("agents", "probs")``.
             reward (NestedKey): rewards, read under ``"next"``, per agent ``[*B, M, 1]``.
                 Defaults to ``("agents", "reward")``.
@@ -141,9 +148,12 @@ class CreditAssignmentLoss(LossModule):
         target_critic: bool,
         group: str,
         reduction: str | None,
+        samples_mc_entropy: int = 1,
         **kwargs,
     ):
         self._reject_arguments(kwargs)
+        action_space = action_space_of(actor_network, samples_mc_entropy=samples_mc_entropy)
+        self._check_critic_action_space(critic_network, action_space)
         if loss_critic_type not in LOSS_CRITIC_TYPES:
             raise ValueError(
                 f"loss_critic_type must be one of {LOSS_CRITIC_TYPES}, got {loss_critic_type!r}"
@@ -159,6 +169,7 @@ class CreditAssignmentLoss(LossModule):
         self.register_coeff_buffer("entropy_coeff", float(entropy_coeff))
         self.register_coeff_buffer("critic_coeff", float(critic_coeff))
         self.loss_critic_type = loss_critic_type
+        self.action_space = action_space
         self.target_critic = target_critic
         self.reduction = reduction
         self.group = group
@@ -183,6 +194,17 @@ class CreditAssignmentLoss(LossModule):
                 raise TypeError(f"{name}: {old!r} is not accepted; use {old + 'f'!r} instead")
         if kwargs:
             raise TypeError(f"{name} got unexpected keyword arguments {sorted(kwargs)}")
+
+    def _check_critic_action_space(self, critic_network, action_space) -> None:
+        critic_continuous = getattr(critic_network, "continuous_actions", None)
+        if critic_continuous is None or critic_continuous == action_space.continuous:
+            return
+        kinds = {True: "continuous", False: "categorical"}
+        raise ValueError(
+            f"{type(self).__name__}: the actor's policy is {kinds[action_space.continuous]} but "
+            f"the critic was built for {kinds[critic_continuous]} actions; build it with "
+            f"continuous_actions={action_space.continuous}"
+        )
 
     # -- keys and value estimator ------------------------------------------------------------
 
@@ -306,28 +328,39 @@ class CreditAssignmentLoss(LossModule):
             f"got {tuple(reward.shape)}{hint}"
         )
 
-    def _taken_action(self, tensordict: TensorDictBase, probs: torch.Tensor) -> torch.Tensor:
-        """The actions taken as indices ``[*B, M]`` (categorical or one-hot in the data)."""
+    def _taken_action(
+        self, tensordict: TensorDictBase, policy_input: torch.Tensor
+    ) -> torch.Tensor:
+        """The actions taken, checked against the policy input's ``[*B, M, A or D]`` layout.
+
+        Indices ``[*B, M]`` for a categorical policy (categorical or one-hot in the data), the
+        action vectors ``[*B, M, D]`` for a continuous one.
+        """
         key = self.tensor_keys.action
         action = get_checked(tensordict, key, what="the actions taken [*B, M]")
-        return action_indices(action, probs.shape[-1], batch_shape=probs.shape[:-1], key=key)
+        return self.action_space.taken(
+            action, policy_input.shape[-1], batch_shape=policy_input.shape[:-1], key=key
+        )
 
     # -- the policy ------------------------------------------------------------------------------
 
     def _write_probs(self, tensordict: TensorDictBase):
-        """Write π (detached) at ``s_t`` and ``s_{t+1}`` under ``probs``; return π at ``s_t``.
+        """Write the policy input (detached) at ``s_t`` and ``s_{t+1}`` under ``probs``.
 
+        The policy input is π itself for a categorical policy, ``E_π[a]`` for a continuous one
+        (:meth:`ActionSpace.policy_input`). Returns the policy at ``s_t``.
         ``π(s_{t+1})`` is row t+1's policy wherever the trajectory continues, so the actor
         only runs on the next observations at episode ends and the batch's edge.
         """
         keys = self.tensor_keys
+        policy_input = self.action_space.policy_input
         with self.actor_network_params.to_module(self.actor_network):
             dist = self.actor_network.get_dist(tensordict)
-            probs = dist.probs.detach()
+            probs = policy_input(dist).detach()
             if probs.shape[:-2] != tensordict.batch_size:
                 raise ValueError(
-                    f"the actor's probabilities must be [*B, M, A] with *B = "
-                    f"{tuple(tensordict.batch_size)}, got {tuple(probs.shape)}"
+                    f"the actor's {self.action_space.policy_input_name} must be [*B, M, n] with "
+                    f"*B = {tuple(tensordict.batch_size)}, got {tuple(probs.shape)}"
                 )
             done = get_checked(tensordict, ("next", keys.done), what="done flags [*B, 1]")
             time_dim = time_dim_of(tensordict)
@@ -335,7 +368,7 @@ class CreditAssignmentLoss(LossModule):
             next_probs = shift_to_next(probs, time_dim).clone()
             with torch.no_grad():
                 boundary_td = tensordict.get("next")[boundary]
-                next_probs[boundary] = self.actor_network.get_dist(boundary_td).probs
+                next_probs[boundary] = policy_input(self.actor_network.get_dist(boundary_td))
         tensordict.set(keys.probs, probs)
         tensordict.set(unravel_key(("next", keys.probs)), next_probs)
         return dist
@@ -348,14 +381,14 @@ class CreditAssignmentLoss(LossModule):
 
     def _actor_terms(self, dist, action, advantage, tensordict) -> dict[str, torch.Tensor]:
         """Unreduced ``loss_objective`` and ``loss_entropy`` ``[*B, M, 1]``, and ``entropy``."""
-        if advantage.shape != action.shape + (1,):
+        log_prob = self.action_space.log_prob(dist, action).unsqueeze(-1)
+        if advantage.shape != log_prob.shape:
             raise ValueError(
-                f"agent advantages must be [*B, M, 1] = {tuple(action.shape) + (1,)}, "
+                f"agent advantages must be [*B, M, 1] = {tuple(log_prob.shape)}, "
                 f"got {tuple(advantage.shape)}"
             )
-        log_prob = dist.log_prob(action).unsqueeze(-1)
         gain, diagnostics = self._policy_gain(log_prob, advantage.detach(), tensordict)
-        entropy = dist.entropy().unsqueeze(-1)
+        entropy = self.action_space.entropy(dist, log_prob.shape[:-1]).unsqueeze(-1)
         return {
             "loss_objective": -gain,
             "loss_entropy": -self.entropy_coeff * entropy,
@@ -381,7 +414,7 @@ class CreditAssignmentLoss(LossModule):
         """
         with self.actor_network_params.to_module(self.actor_network):
             dist = self.actor_network.get_dist(tensordict)
-        action = self._taken_action(tensordict, dist.probs)
+        action = self._taken_action(tensordict, self.action_space.policy_input(dist))
         return self._reduced(self._actor_terms(dist, action, advantage, tensordict), tensordict)
 
     # -- what each loss writes -------------------------------------------------------------------

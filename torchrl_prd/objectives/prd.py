@@ -18,6 +18,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives.utils import _cache_values, distance_loss
 
+from torchrl_prd.objectives.action_spaces import sum_action_dims
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.utils import explained_variance, get_checked
@@ -113,12 +114,21 @@ class PRDLoss(CreditAssignmentLoss):
     The shared machinery (validation, probabilities for the critic, keys, reduction) is
     :class:`~torchrl_prd.objectives.credit_assignment.CreditAssignmentLoss`'s.
 
+    Continuous actions: give it a continuous actor (e.g. TorchRL's multi-agent
+    ``ProbabilisticActor`` with ``TanhNormal``) and a critic built with
+    ``PRDCritic(..., continuous_actions=True)``. The critic then reads the policy's expected
+    action :math:`E_{\pi_i}[a_i]` in place of :math:`a_i`, where the discrete critic reads
+    :math:`\pi_i` in place of :math:`\mathrm{onehot}(a_i)`; :math:`\log \pi_i(a_i)` sums over
+    the action dims, and an entropy without closed form (``TanhNormal``) is estimated from
+    ``samples_mc_entropy`` samples, as in TorchRL's ``ClipPPOLoss``
+    (:mod:`~torchrl_prd.objectives.action_spaces`, ``docs/continuous.md``).
+
     Args:
-        actor_network (ProbabilisticTensorDictSequential): categorical policy writing
-            ``(group, "action")`` (e.g. a :class:`~torchrl.modules.ProbabilisticActor` with
-            ``torch.distributions.Categorical``).
-        critic_network (TensorDictModule): a :class:`~torchrl_prd.PRDCritic` or any module with
-            its in_keys and out_keys.
+        actor_network (ProbabilisticTensorDictSequential): policy writing ``(group, "action")``:
+            categorical (e.g. a :class:`~torchrl.modules.ProbabilisticActor` with
+            ``torch.distributions.Categorical``) or continuous (``TanhNormal``, ``Normal``, ...).
+        critic_network (TensorDictModule): a :class:`~torchrl_prd.PRDCritic` (built for the
+            actor's kind of actions) or any module with its in_keys and out_keys.
 
     Keyword Args:
         mode (str): one of :data:`PRD_MODES`. Defaults to ``"prd"``.
@@ -142,6 +152,8 @@ class PRDLoss(CreditAssignmentLoss):
         group (str): agent group. Defaults to ``"agents"``.
         reduction (str, optional): ``"mean"``, ``"sum"`` or ``"none"``; ``None`` (default)
             means ``"mean"``, as in TorchRL.
+        samples_mc_entropy (int): samples of the entropy estimate of a continuous policy
+            without a closed-form entropy (``TanhNormal``). Defaults to 1, as in TorchRL.
 
     Value estimation: ``loss.make_value_estimator("pairwise_gae", gamma=0.99, lmbda=0.98,
     critic_lmbda=0.8)`` (these are the defaults).
@@ -179,8 +191,9 @@ class PRDLoss(CreditAssignmentLoss):
                 Defaults to ``("agents", "pairwise_value")``.
             attention_weight (NestedKey): the critic's ``w_ij`` ``[*B, M, M]``.
                 Defaults to ``("agents", "attention_weight")``.
-            sample_log_prob (NestedKey): log-probs at collection ``[*B, M]``, read with
-                ``clip_epsilon``. Defaults to ``("agents", "action_log_prob")``.
+            sample_log_prob (NestedKey): log-probs at collection ``[*B, M]`` (or per action dim
+                ``[*B, M, D]``, summed), read with ``clip_epsilon``.
+                Defaults to ``("agents", "action_log_prob")``.
         """
 
         advantage: NestedKey = ("agents", "pairwise_advantage")
@@ -211,6 +224,7 @@ class PRDLoss(CreditAssignmentLoss):
         target_critic: bool = False,
         group: str = "agents",
         reduction: str | None = None,
+        samples_mc_entropy: int = 1,
         **kwargs,
     ):
         self._reject_arguments(kwargs)
@@ -229,6 +243,7 @@ class PRDLoss(CreditAssignmentLoss):
             target_critic=target_critic,
             group=group,
             reduction=reduction,
+            samples_mc_entropy=samples_mc_entropy,
         )
         self.mode = mode
         self.keep_own_stream = keep_own_stream
@@ -359,7 +374,8 @@ class PRDLoss(CreditAssignmentLoss):
             return super()._policy_gain(log_prob, advantage, tensordict)
         old_log_prob = get_checked(
             tensordict, self.tensor_keys.sample_log_prob, what="log-probs at collection"
-        ).reshape(log_prob.shape)
+        )
+        old_log_prob = sum_action_dims(old_log_prob, log_prob.shape[:-1]).unsqueeze(-1)
         ratio = (log_prob - old_log_prob.detach()).exp()
         clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
         gain = torch.minimum(ratio * advantage, clipped * advantage)

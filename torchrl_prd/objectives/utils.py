@@ -75,8 +75,9 @@ def _float_action_hint(action: torch.Tensor, n_actions: int, batch_shape: torch.
     if action.shape in (batch_shape, batch_shape + (1,)):
         return "; they look like action indices: cast them with .long()"
     return (
-        f"; continuous actions are not supported (the policy is categorical over "
-        f"{n_actions} actions)"
+        f"; continuous actions are not supported here (categorical over {n_actions} actions): "
+        "PRDLoss with a continuous actor (e.g. TanhNormal) and "
+        "PRDCritic(..., continuous_actions=True) take them"
     )
 
 
@@ -86,7 +87,8 @@ def onehot_actions(
     """Actions as float ``[*B, M, A]``: categorical ``[*B, M]`` ints, int/bool one-hot, or floats.
 
     Float inputs of shape ``[*B, M, A]`` pass through unchanged, so a policy's probabilities can
-    stand in for an action not taken (the TD bootstrap at truncations does this).
+    stand in for an action not taken (the TD bootstrap at truncations does this), and so do
+    continuous action vectors against their expected actions (``A`` is then their dimension).
     ``batch_shape`` is ``[*B, M]``; anything else raises an error naming ``key``.
     """
     batch_shape = torch.Size(batch_shape)
