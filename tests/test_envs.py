@@ -545,4 +545,7 @@ def test_out_of_range_actions_rejected():
     with pytest.raises(ValueError, match="range"):
         env.step(td)
     with pytest.raises(ValueError, match="categorical"):
-        type(env.base_env)(scenario=TASKS["factory"](), num_envs=1, continuous_actions=True)
+        type(env.base_env)(
+            scenario=TASKS["factory"](), num_envs=1, continuous_actions=False,
+            categorical_actions=False,
+        )

@@ -17,6 +17,13 @@ formula) instead of VMAS's per-entity loop.
 Agents are indexed by their integer position in ``world.agents`` (``agent_0`` ...
 ``agent_{M-1}``), never by parsing their names.
 
+Every task has two action interfaces (:mod:`torchrl_prd.envs.dynamics`): the paper's five
+discrete actions, or continuous forces ``5 u`` with ``u`` in ``[-1, 1]^2``. VMAS does not tell
+a scenario which one its environment uses, so the environment sets
+:attr:`PointMassScenario.continuous_actions` before the world is built
+(:class:`~torchrl_prd.envs.vmas_env.PRDVmasEnv` does; with VMAS's or TorchRL's own
+constructors set it on the instance to match their ``continuous_actions``).
+
 Progress is ``d(t-1) - d(t)`` with ``d(t-1)`` read from the state the step starts in, so
 the first step after a reset is measured from the spawn (the research code paid 0 there)
 and hand-placed states (:meth:`PointMassScenario.set_state`) need no bookkeeping.
@@ -51,14 +58,14 @@ from vmas.simulator.core import Agent, Sphere, World
 from vmas.simulator.scenario import BaseScenario
 
 from torchrl_prd.envs.dynamics import (
-    action_forces,
+    ActionInterface,
     AGENT_RADIUS,
     contact_forces,
+    ContinuousForceInterface,
     DAMPING,
     DT,
-    FiveWayDynamics,
+    FiveWayInterface,
     MASS,
-    N_ACTIONS,
 )
 
 __all__ = [
@@ -163,6 +170,9 @@ class PointMassScenario(BaseScenario):
     #: Radius of "at goal" for the ``at_goal`` info.
     goal_radius: ClassVar[float] = 0.1
     agent_radius: ClassVar[float] = AGENT_RADIUS
+    #: Act with continuous forces instead of the five discrete actions; set on the instance
+    #: before the world is built, to match the environment's ``continuous_actions``.
+    continuous_actions: bool = False
 
     # --- subclass hooks -----------------------------------------------------------------
     def configure(self, **kwargs) -> int:
@@ -215,6 +225,9 @@ class PointMassScenario(BaseScenario):
         self._batch_dim = batch_dim
         self._device = torch.device(device)
         self.n_agents = self.configure(**kwargs)
+        self.action_interface: ActionInterface = (
+            ContinuousForceInterface() if self.continuous_actions else FiveWayInterface()
+        )
         # One substep, no walls: exactly the MPE integrator (see dynamics.py).
         world = PointMassWorld(
             batch_dim,
@@ -235,8 +248,7 @@ class PointMassScenario(BaseScenario):
                     rotatable=False,
                     mass=MASS,
                     u_range=1.0,
-                    dynamics=FiveWayDynamics(),
-                    discrete_action_nvec=[N_ACTIONS],
+                    **self.action_interface.agent_kwargs(),
                 )
             )
         self._index = {agent.name: i for i, agent in enumerate(world.agents)}
@@ -267,8 +279,8 @@ class PointMassScenario(BaseScenario):
             self._reward[env_index] = 0
 
     def pre_step(self) -> None:
-        u = torch.stack([agent.action.u[:, 0] for agent in self.world.agents], dim=1)
-        self.apply_forces(action_forces(u))
+        u = torch.stack([agent.action.u for agent in self.world.agents], dim=1)
+        self.apply_forces(self.action_interface.vmas_forces(u))
 
     def apply_forces(self, forces: torch.Tensor) -> None:
         """Set the forces ``[B, M, 2]`` VMAS integrates next (contact added here).

@@ -1,7 +1,8 @@
 """The PRD tasks as PettingZoo ``ParallelEnv`` objects (one environment, numpy I/O).
 
 :func:`make_pettingzoo_env` runs a task through VMAS's own per-agent step with
-``num_envs=1``: gymnasium spaces (``Box`` observations, ``Discrete(5)`` actions), seeding
+``num_envs=1``: gymnasium spaces (``Box`` observations, ``Discrete(5)`` actions, or with
+``continuous_actions=True`` ``Box(-1, 1, (2,))`` forces), seeding
 through ``reset(seed=...)``, no terminations and a truncation of every agent at
 ``max_steps``. It passes ``pettingzoo.test.parallel_api_test`` and TorchRL's
 :class:`~torchrl.envs.libs.pettingzoo.PettingZooWrapper` accepts it (its default group
@@ -33,6 +34,8 @@ class PRDParallelEnv(ParallelEnv):
 
     Keyword Args:
         max_steps (int): Steps after which every agent is truncated.
+        continuous_actions (bool): ``Box(-1, 1, (2,))`` force actions instead of
+            ``Discrete(5)`` (see :mod:`torchrl_prd.envs.dynamics`).
         render_mode (str, optional): ``"rgb_array"`` makes :meth:`render` return frames.
         **task_kwargs: Task arguments (``n_agents``, ``n_teams`` ...).
     """
@@ -40,7 +43,13 @@ class PRDParallelEnv(ParallelEnv):
     metadata = {"name": "torchrl_prd", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(
-        self, task: str, *, max_steps: int = 50, render_mode: str | None = None, **task_kwargs
+        self,
+        task: str,
+        *,
+        max_steps: int = 50,
+        continuous_actions: bool = False,
+        render_mode: str | None = None,
+        **task_kwargs,
     ):
         self.max_steps = check_int("make_pettingzoo_env", "max_steps", max_steps)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -49,13 +58,14 @@ class PRDParallelEnv(ParallelEnv):
                 f"{self.metadata['render_modes']} or None"
             )
         self.scenario: PointMassScenario = get_task(task)()
+        self.scenario.continuous_actions = continuous_actions  # VMAS does not tell the scenario
         self.metadata = {**self.metadata, "name": f"torchrl_prd_{task}"}
         self.render_mode = render_mode
         self._env = vmas.make_env(
             self.scenario,
             num_envs=1,
             device="cpu",
-            continuous_actions=False,
+            continuous_actions=continuous_actions,
             max_steps=None,  # the time limit is ours, as a truncation
             **task_kwargs,
         )
@@ -67,12 +77,19 @@ class PRDParallelEnv(ParallelEnv):
             name: spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
             for name in self.possible_agents
         }
-        self._action_spaces = {name: spaces.Discrete(N_ACTIONS) for name in self.possible_agents}
+        if continuous_actions:
+            make_space = lambda: spaces.Box(-1.0, 1.0, (2,), np.float32)  # noqa: E731
+            # one environment: VMAS wants [1, action_size] per agent
+            self._vmas_action = lambda a: torch.as_tensor(a, dtype=torch.float32).reshape(1, 2)
+        else:
+            make_space = lambda: spaces.Discrete(N_ACTIONS)  # noqa: E731
+            self._vmas_action = lambda a: torch.tensor([[int(a)]], dtype=torch.long)
+        self._action_spaces = {name: make_space() for name in self.possible_agents}
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._observation_spaces[agent]
 
-    def action_space(self, agent: str) -> spaces.Discrete:
+    def action_space(self, agent: str) -> spaces.Discrete | spaces.Box:
         return self._action_spaces[agent]
 
     def influence_graph(self) -> torch.Tensor:
@@ -95,9 +112,7 @@ class PRDParallelEnv(ParallelEnv):
         missing = [name for name in self.possible_agents if name not in actions]
         if missing:
             raise KeyError(f"no action for agents {missing}")
-        action_list = [
-            torch.tensor([[int(actions[name])]], dtype=torch.long) for name in self.possible_agents
-        ]
+        action_list = [self._vmas_action(actions[name]) for name in self.possible_agents]
         _, rewards, _, _ = self._env.step(action_list)
         self._t += 1
         truncated = self._t >= self.max_steps
@@ -143,7 +158,12 @@ class PRDParallelEnv(ParallelEnv):
 
 
 def make_pettingzoo_env(
-    task: str, *, max_steps: int = 50, render_mode: str | None = None, **task_kwargs
+    task: str,
+    *,
+    max_steps: int = 50,
+    continuous_actions: bool = False,
+    render_mode: str | None = None,
+    **task_kwargs,
 ) -> PRDParallelEnv:
     """A PettingZoo ``ParallelEnv`` of ``task`` (see :class:`PRDParallelEnv`).
 
@@ -153,4 +173,10 @@ def make_pettingzoo_env(
         >>> env.rollout(10)["next", "agent", "reward"].shape
         torch.Size([10, 9, 1])
     """
-    return PRDParallelEnv(task, max_steps=max_steps, render_mode=render_mode, **task_kwargs)
+    return PRDParallelEnv(
+        task,
+        max_steps=max_steps,
+        continuous_actions=continuous_actions,
+        render_mode=render_mode,
+        **task_kwargs,
+    )

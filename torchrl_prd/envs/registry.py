@@ -3,7 +3,9 @@
 ``make_env(task)`` builds a :class:`~torchrl_prd.envs.vmas_env.PRDVmasEnv` (a
 :class:`~torchrl.envs.libs.vmas.VmasEnv` with a batched step) over a *fresh* scenario
 instance (VMAS shares state between environments built from one instance),
-with discrete categorical actions, and adds two transforms:
+with the paper's five discrete (categorical) actions or, with ``continuous_actions=True``,
+continuous forces (VMAS's continuous interface, :mod:`torchrl_prd.envs.dynamics`), and adds
+two transforms:
 
 * :class:`~torchrl.envs.transforms.StepCounter` with ``max_steps``: the time limit
   appears as ``truncated`` (and ``done``) while ``terminated`` stays False, so value
@@ -56,6 +58,7 @@ def make_env(
     device: str | torch.device = "cpu",
     seed: int | None = None,
     max_steps: int = 50,
+    continuous_actions: bool = False,
     **task_kwargs,
 ) -> TransformedEnv:
     """A batched TorchRL environment of one of the :data:`TASKS`.
@@ -69,12 +72,15 @@ def make_env(
         seed (int, optional): Seeds VMAS (torch's CPU generator): the same seed gives the same
             spawns.
         max_steps (int): Episode length; reached, it is reported as ``truncated``.
+        continuous_actions (bool): Act with forces ``5 u``, ``u`` in ``[-1, 1]^2`` (the discrete
+            actions' force scale), instead of the five discrete actions.
         **task_kwargs: Task arguments such as ``n_agents`` or ``n_teams``; unknown ones raise
             ``TypeError``, invalid values ``ValueError``.
 
     Returns:
         TransformedEnv: Group ``"agents"``: ``("agents", "observation")`` ``[num_envs, M, obs_dim]``
-            float32, ``("agents", "action")`` ``[num_envs, M]`` int64 in ``range(5)``,
+            float32, ``("agents", "action")`` ``[num_envs, M]`` int64 in ``range(5)`` (with
+            ``continuous_actions``, float32 ``[num_envs, M, 2]`` in ``[-1, 1]``),
             ``("next", "agents", "reward")`` ``[num_envs, M, 1]``, the infos of
             :func:`task_info_keys` under ``("agents", "info", name)`` ``[num_envs, M, 1]``,
             ``("agents", "episode_reward")`` and root ``done`` / ``terminated`` / ``truncated``
@@ -84,6 +90,9 @@ def make_env(
         >>> env = make_env("collision_v1", num_envs=4, seed=0)
         >>> env.rollout(50)["next", "agents", "reward"].shape
         torch.Size([4, 50, 8, 1])
+        >>> env = make_env("paired_agents", continuous_actions=True)
+        >>> env.full_action_spec["agents", "action"].shape
+        torch.Size([1, 30, 2])
     """
     scenario_cls = get_task(task)
     check_int("make_env", "num_envs", num_envs)
@@ -92,7 +101,7 @@ def make_env(
         scenario=scenario_cls(),
         num_envs=num_envs,
         device=device,
-        continuous_actions=False,
+        continuous_actions=continuous_actions,
         categorical_actions=True,
         max_steps=None,
         seed=seed,

@@ -5,8 +5,9 @@ the scenario for each agent's observation, reward and info (cloning each), and T
 then builds one TensorDict per agent and stacks them. For the PRD tasks (up to 30 agents,
 one group) that Python work costs more than the physics. Our scenarios already hold every
 quantity as a ``[B, M, ...]`` tensor, so this subclass keeps ``VmasEnv``'s construction,
-specs and seeding and replaces only ``_step`` / ``_reset``' data path: the categorical
-actions ``[B, M]`` become forces in one lookup, the VMAS world integrates them
+specs and seeding and replaces only ``_step`` / ``_reset``' data path: the actions (categorical
+``[B, M]``, or continuous ``[B, M, 2]``) become forces in one batched call, the VMAS world
+integrates them
 (:class:`~torchrl_prd.envs.base.PointMassWorld`: VMAS's update batched over agents), and
 the output TensorDict is filled from the scenario's caches. The result is identical to
 the per-agent path (``tests/test_envs.py`` checks it) and the specs are ``VmasEnv``'s.
@@ -22,7 +23,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.libs.vmas import VmasEnv
 
 from torchrl_prd.envs.base import PointMassScenario
-from torchrl_prd.envs.dynamics import discrete_forces, N_ACTIONS
 from torchrl_prd.envs.render import FRAME_SIZE, render_frame
 
 __all__ = ["PRDVmasEnv"]
@@ -31,15 +31,22 @@ __all__ = ["PRDVmasEnv"]
 class PRDVmasEnv(VmasEnv):
     """``VmasEnv`` over a :class:`~torchrl_prd.envs.base.PointMassScenario`.
 
-    Takes ``VmasEnv``'s arguments; actions must be discrete and categorical (the only
-    configuration the PRD tasks define). The scenario is ``self.scenario``.
+    Takes ``VmasEnv``'s arguments. With ``continuous_actions=True`` (``VmasEnv``'s default)
+    actions are forces ``[B, M, 2]`` in ``[-1, 1]`` (out-of-range values raise unless
+    ``clamp_actions=True``); with ``False``, the five discrete actions, which must be
+    categorical (``categorical_actions=True``). The scenario is ``self.scenario``.
     """
 
     def __init__(self, scenario: PointMassScenario, **kwargs):
         if not isinstance(scenario, PointMassScenario):
             raise TypeError(f"expected a PointMassScenario instance, got {type(scenario)}")
-        if kwargs.get("continuous_actions", True) or not kwargs.get("categorical_actions", True):
-            raise ValueError("PRD tasks take categorical discrete actions only")
+        continuous = kwargs.get("continuous_actions", True)
+        if not continuous and not kwargs.get("categorical_actions", True):
+            raise ValueError(
+                "the PRD tasks' discrete actions are categorical only (categorical_actions=True)"
+            )
+        # VMAS does not pass its action mode to the scenario, which builds the agents
+        scenario.continuous_actions = bool(continuous)
         super().__init__(scenario=scenario, **kwargs)
         self._group = "agents"
         if list(self.group_map) != [self._group]:
@@ -104,11 +111,9 @@ class PRDVmasEnv(VmasEnv):
         return self._output(with_reward=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get((self._group, "action")).to(self.device).long()
-        # A negative index would silently pick another action's force.
-        if action.numel() and (action.min() < 0 or action.max() >= N_ACTIONS):
-            raise ValueError(f"actions must lie in range({N_ACTIONS}), got {action.unique()}")
-        self.scenario.apply_forces(discrete_forces(action))
+        action = tensordict.get((self._group, "action")).to(self.device)
+        forces = self.scenario.action_interface.forces(action, clamp=self._env.clamp_action)
+        self.scenario.apply_forces(forces)
         self._env.world.step()
         self.scenario.post_step()
         self._env.steps += 1
