@@ -173,7 +173,9 @@ def test_expected_action_of_a_tanh_normal_matches_the_integral():
     torch.testing.assert_close(mean.double(), reference, atol=2e-3, rtol=0)
     # a near-deterministic policy expects its squashed location, and the mean is not tanh(loc)
     sharp = TanhNormal(loc, torch.full_like(loc, 1e-4), low=-2.0, high=0.5)
-    torch.testing.assert_close(expected_action(sharp), sharp.deterministic_sample, atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        expected_action(sharp), sharp.deterministic_sample, atol=1e-4, rtol=0
+    )
     assert (mean - dist.deterministic_sample).abs().max() > 0.05
 
 
@@ -366,3 +368,20 @@ def test_make_prd_actor_continuous_is_a_bounded_tanh_normal():
     same["agents", "observation"][:] = same["agents", "observation"][:, :1]
     loc = actor.get_dist_params(same)["agents", "loc"]
     torch.testing.assert_close(loc, loc[:, :1].expand_as(loc))
+
+
+def test_non_finite_continuous_actions_are_named_before_any_network_runs():
+    module = PerAgentGaussian()
+    actor = gaussian_actor(module)
+    loss = PRDLoss(actor, zero_value_critic())
+    td = continuous_batch(actor)
+    calls = []
+    module.register_forward_hook(lambda *_: calls.append(1))
+    loss(td)
+    assert calls  # the hook sees the policy run
+    calls.clear()
+    td["agents", "action"][1, 3, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"\('agents', 'action'\) has a non-finite value \(nan\) "
+                                         r"at index \(1, 3, 2, 0\)"):
+        loss(td)
+    assert not calls

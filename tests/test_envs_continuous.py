@@ -1,4 +1,4 @@
-"""The PRD tasks with continuous actions: VMAS's continuous interface at the discrete force scale."""
+"""The PRD tasks with continuous actions: VMAS's continuous interface, the discrete force scale."""
 from __future__ import annotations
 
 import pytest

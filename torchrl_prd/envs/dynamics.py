@@ -167,7 +167,7 @@ class ActionInterface:
 
 
 class FiveWayInterface(ActionInterface):
-    """The paper's five discrete actions: VMAS's one five-level action dim, categorical ``[B, M]``."""
+    """The paper's five discrete actions: one five-level VMAS action dim, categorical ``[B, M]``."""
 
     continuous = False
 

@@ -5,16 +5,15 @@ the acting agent i, the policy's expectation of that vector, :math:`E_{\pi_i}[x(
 place (:class:`~torchrl_prd.PRDCritic`). The losses score the actions taken with
 :math:`\log \pi_i(a_i)` and add an entropy bonus. What these are depends on the action space:
 
-======================  ==============================  =====================================
-                        :class:`CategoricalActions`     :class:`ContinuousActions`
-======================  ==============================  =====================================
-actions taken           indices ``[*B, M]`` (or one-hot)  vectors ``[*B, M, D]``
-critic input x(a)       ``onehot(a)`` ``[*B, M, A]``     ``a`` itself ``[*B, M, D]``
-policy input E_π[x(a)]  ``probs`` (π itself)            the expected action ``E_π[a]``
-log π_i(a_i)            ``dist.log_prob(a)``            summed over the D action dims
-entropy                 closed form                     closed form where the distribution has
-                                                        one, else a sampled estimate
-======================  ==============================  =====================================
+========================  ==================================  ====================================
+                          :class:`CategoricalActions`         :class:`ContinuousActions`
+========================  ==================================  ====================================
+actions taken             indices ``[*B, M]`` (or one-hot)    vectors ``[*B, M, D]``
+critic input x(a)         ``onehot(a)`` ``[*B, M, A]``        ``a`` itself ``[*B, M, D]``
+policy input E_π[x(a)]    ``probs`` (π itself)                the expected action ``E_π[a]``
+log π_i(a_i)              ``dist.log_prob(a)``                summed over the D action dims
+entropy                   closed form                         closed form, else a sampled estimate
+========================  ==================================  ====================================
 
 Both columns keep the same relation: the policy input is the expectation of the critic's
 action input, so a critic whose first layer is linear in the action sees the expected
@@ -63,7 +62,7 @@ QUADRATURE_NODES = 32
 
 
 class ActionSpace(abc.ABC):
-    """The actions of one kind of policy, as PRD's losses and critic read them (module docstring)."""
+    """The actions of one kind of policy as PRD's losses and critic read them (module docstring)."""
 
     #: whether actions are real vectors (True) or choices among A actions (False)
     continuous: ClassVar[bool]
@@ -79,7 +78,7 @@ class ActionSpace(abc.ABC):
 
     @abc.abstractmethod
     def policy_input(self, dist: D.Distribution) -> torch.Tensor:
-        """``E_π[x(a)]`` ``[*B, M, size]``: what stands in for an action the critic must not see."""
+        """``E_π[x(a)]`` ``[*B, M, size]``, standing in for an action the critic must not see."""
 
     @abc.abstractmethod
     def taken(

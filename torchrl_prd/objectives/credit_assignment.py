@@ -13,7 +13,7 @@ counterfactual baseline). :class:`CreditAssignmentLoss` owns everything else, on
 - the options every loss takes and their checks (``entropy_coeff``, ``critic_coeff``,
   ``loss_critic_type``, ``group``, ``reduction``; ``gamma=`` in a constructor raises);
 - input validation before any network runs: missing keys, agent count, action format, reward
-  shape, NaN or infinite observations and rewards (each named with its key and index);
+  shape, NaN or infinite observations, actions and rewards (each named with its key and index);
 - the policy's input to the critic at ``s_t`` and ``s_{t+1}``, written (detached) under
   ``probs``: its probabilities, or for a continuous policy its expected action;
 - the action space (:mod:`~torchrl_prd.objectives.action_spaces`), read once from the actor:
@@ -289,7 +289,8 @@ class CreditAssignmentLoss(LossModule):
 
         The networks' inputs, the observations and the rewards are required; under ``"next"``
         the actor's inputs and the observations too (the actor runs there at episode ends),
-        the critic's other inputs are checked where present. One ``isfinite`` pass per tensor.
+        the critic's other inputs are checked where present, and so are the actions taken
+        (continuous ones can be NaN). One ``isfinite`` pass per tensor.
         """
         keys = self.tensor_keys
         n_agents = self._check_observation(tensordict)
@@ -304,6 +305,9 @@ class CreditAssignmentLoss(LossModule):
                 )
             elif next_td.get(key, None) is not None:
                 inputs[("next", key)] = next_td.get(key)
+        action = tensordict.get(keys.action, None)  # a missing one is named where it is read
+        if action is not None:
+            inputs[unravel_key(keys.action)] = action
         reward_key = unravel_key(("next", keys.reward))
         reward = get_checked(tensordict, reward_key, what="rewards [*B, M, 1]")
         inputs[reward_key] = reward

@@ -46,7 +46,8 @@ class PairwiseGAE(ValueEstimatorBase):
     within an episode, and the critic's target is the TD(λ') return of the same stream.
     The critic (e.g. :class:`~torchrl_prd.PRDCritic`) is evaluated at ``s_t`` with the actions
     taken and at ``s_{t+1}`` with the actions taken at ``t+1`` — or, where no action was taken
-    (a truncation, the batch's last step), the policy's probabilities as a soft action. Agent
+    (a truncation, the batch's last step), the policy input the loss wrote under ``probs``:
+    the probabilities as a soft action, or a continuous policy's expected action. Agent
     j's reward ``("next", group, "reward")[..., j, :]`` is broadcast over rows i. Truncation
     bootstraps from ``V(s_{t+1})``; termination does not.
 
