@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
@@ -50,3 +51,22 @@ def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, mo
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.95
     assert final_mean(tmp_path, "train/relevance/influencer_mass") >= 0.9
     assert final_mean(tmp_path, "train/value_out_of_range") < 0.05
+
+
+def test_embedded_default_climbs_as_the_readme_says_and_holds(train, tmp_path, monkeypatch):
+    """``python examples/prd_ac.py`` (4 paired agents, 300 iterations): the README's curve.
+
+    On the development machine: −0.68 in the first batch, 3.4–3.7 over the last 10 %, the
+    15-iteration moving average at most 0.2 below its running peak at any point.
+    """
+    monkeypatch.chdir(tmp_path)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("prd_ac", overrides=["checkpoint.interval=0", "progress_bar=false"])
+    train(cfg)
+    _, reward = read_scalar(tmp_path, "train/episode_reward")
+    assert len(reward) == 300
+    assert reward[:5].mean() < 0.5
+    assert final_mean(tmp_path, "train/episode_reward") >= 3.0
+    smoothed = np.convolve(reward, np.ones(15) / 15, mode="valid")
+    drawdown = np.maximum.accumulate(smoothed) - smoothed  # below the best so far
+    assert drawdown.max() <= 0.6, f"the curve fell by {drawdown.max():.2f} after rising"
