@@ -99,6 +99,14 @@ def test_config_errors_read_as_one_line_naming_the_option(overrides, line):
     assert "\n" not in config_error_line(err.value)
 
 
+def test_task_argument_errors_are_config_errors_in_one_line():
+    from torchrl_prd.training import build
+
+    with pytest.raises(CONFIG_ERRORS) as err:
+        build(tiny_config("task.n_agents=3"), collector=False)  # paired agents come in pairs
+    assert config_error_line(err.value) == "paired_agents: n_agents must be even, got 3"
+
+
 @pytest.mark.parametrize(
     "override,message",
     [

@@ -10,7 +10,7 @@ task headlessly, with a relevant-set matrix as arrows, and ``write_gif`` animate
 """
 from __future__ import annotations
 
-from torchrl_prd.envs.base import PointMassScenario
+from torchrl_prd.envs.base import PointMassScenario, TaskArgumentError
 from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
 from torchrl_prd.envs.factory import Factory
 from torchrl_prd.envs.paired_agents import PairedAgents
@@ -31,6 +31,7 @@ __all__ = [
     "PRDVmasEnv",
     "PairedAgents",
     "PointMassScenario",
+    "TaskArgumentError",
     "SocialDilemma",
     "get_task",
     "get_vmas_rng_state",

@@ -74,14 +74,19 @@ __all__ = [
     "check_int",
     "pairwise_distance",
     "scenario_of",
+    "TaskArgumentError",
     "uniform",
 ]
 
 
+class TaskArgumentError(ValueError):
+    """A task argument (size, teams, ...) the task cannot take; the message names both."""
+
+
 def check_int(task: str, name: str, value, *, minimum: int = 1) -> int:
-    """``value`` as an int, or a ``ValueError`` naming the task and the argument."""
+    """``value`` as an int, or a :class:`TaskArgumentError` naming the task and the argument."""
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{task}: {name} must be an int >= {minimum}, got {value!r}")
+        raise TaskArgumentError(f"{task}: {name} must be an int >= {minimum}, got {value!r}")
     return value
 
 

@@ -34,7 +34,13 @@ from typing import ClassVar
 
 import torch
 
-from torchrl_prd.envs.base import check_int, pairwise_distance, PointMassScenario, uniform
+from torchrl_prd.envs.base import (
+    check_int,
+    pairwise_distance,
+    PointMassScenario,
+    TaskArgumentError,
+    uniform,
+)
 
 __all__ = ["CollisionV1", "CollisionV2", "CollisionV3"]
 
@@ -56,13 +62,13 @@ class _CrossingScenario(PointMassScenario):
 
     def _set_teams(self, n_agents: int, n_teams: int) -> int:
         if n_agents % n_teams:
-            raise ValueError(
+            raise TaskArgumentError(
                 f"{self.task_name}: n_agents ({n_agents}) must be divisible by "
                 f"n_teams ({n_teams})"
             )
         team_size = n_agents // n_teams
         if -(-team_size // 4) > _MAX_PER_EDGE:
-            raise ValueError(
+            raise TaskArgumentError(
                 f"{self.task_name}: at most {4 * _MAX_PER_EDGE} agents per spawn group fit "
                 f"on the perimeter without overlap, got {team_size}"
             )

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_prd.envs.base import check_int, PointMassScenario, uniform
+from torchrl_prd.envs.base import check_int, PointMassScenario, TaskArgumentError, uniform
 
 __all__ = ["Factory"]
 
@@ -66,9 +66,11 @@ class Factory(PointMassScenario):
             n_agents = _CELL * (3 if n_cells is None else n_cells)
         check_int(self.task_name, "n_agents", n_agents, minimum=_CELL)
         if n_agents % _CELL:
-            raise ValueError(f"{self.task_name}: n_agents must be a multiple of 3, got {n_agents}")
+            raise TaskArgumentError(
+                f"{self.task_name}: n_agents must be a multiple of 3, got {n_agents}"
+            )
         if n_cells is not None and n_cells * _CELL != n_agents:
-            raise ValueError(
+            raise TaskArgumentError(
                 f"{self.task_name}: n_agents ({n_agents}) != 3 * n_cells ({n_cells})"
             )
         self.n_cells = n_agents // _CELL

@@ -27,7 +27,13 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_prd.envs.base import check_int, pairwise_distance, PointMassScenario, uniform
+from torchrl_prd.envs.base import (
+    check_int,
+    pairwise_distance,
+    PointMassScenario,
+    TaskArgumentError,
+    uniform,
+)
 
 __all__ = ["PairedAgents"]
 
@@ -45,7 +51,7 @@ class PairedAgents(PointMassScenario):
     def configure(self, *, n_agents: int = 30) -> int:
         check_int(self.task_name, "n_agents", n_agents, minimum=2)
         if n_agents % 2:
-            raise ValueError(f"{self.task_name}: n_agents must be even, got {n_agents}")
+            raise TaskArgumentError(f"{self.task_name}: n_agents must be even, got {n_agents}")
         self.partner = torch.arange(n_agents - 1, -1, -1)
         self._partner_dev = self.partner.to(self._device)
         return n_agents

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEnv
 
-from torchrl_prd.envs.base import check_int, PointMassScenario, scenario_of
+from torchrl_prd.envs.base import check_int, PointMassScenario, scenario_of, TaskArgumentError
 from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
 from torchrl_prd.envs.factory import Factory
 from torchrl_prd.envs.paired_agents import PairedAgents
@@ -43,7 +43,7 @@ def get_task(task: str) -> type[PointMassScenario]:
     try:
         return TASKS[task]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}") from None
+        raise TaskArgumentError(f"unknown task {task!r}; available: {sorted(TASKS)}") from None
 
 
 def task_info_keys(task: str) -> list[str]:

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_prd.envs.base import check_int, PointMassScenario, uniform
+from torchrl_prd.envs.base import check_int, PointMassScenario, TaskArgumentError, uniform
 
 __all__ = ["SocialDilemma"]
 
@@ -52,9 +52,11 @@ class SocialDilemma(PointMassScenario):
         check_int(self.task_name, "n_agents", n_agents, minimum=2)
         check_int(self.task_name, "n_teams", n_teams, minimum=2)
         if n_teams > _MAX_TEAMS:
-            raise ValueError(f"{self.task_name}: n_teams must be <= {_MAX_TEAMS}, got {n_teams}")
+            raise TaskArgumentError(
+                f"{self.task_name}: n_teams must be <= {_MAX_TEAMS}, got {n_teams}"
+            )
         if n_agents % n_teams:
-            raise ValueError(
+            raise TaskArgumentError(
                 f"{self.task_name}: n_agents ({n_agents}) must be divisible by "
                 f"n_teams ({n_teams})"
             )

@@ -26,6 +26,7 @@ from hydra.errors import CompactHydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from torchrl_prd.envs.base import TaskArgumentError
 from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
 from torchrl_prd.training.config import ConfigError, unknown_key_message
 from torchrl_prd.training.schema import option_names
@@ -40,7 +41,9 @@ __all__ = [
 ]
 
 # errors in what the user asked for, as opposed to errors in the code
-CONFIG_ERRORS = (CompactHydraException, OmegaConfBaseException, ConfigError, CheckpointError)
+CONFIG_ERRORS = (
+    CompactHydraException, OmegaConfBaseException, ConfigError, CheckpointError, TaskArgumentError
+)
 
 
 def resumed_run_dir_or(new_dir: str, *, _root_: DictConfig) -> str:
