@@ -1,6 +1,7 @@
 # PRD-AC and its baselines (Freed et al., RA-L 2022). `python examples/prd_ac.py` trains the
-# small embedded task below; `+task=<name>` picks a paper task (conf/task/), `algorithm=<name>`
-# a baseline or ablation (conf/algorithm/). Paper hyperparameters are the defaults.
+# small embedded task below; `+task=<name>` picks a paper task (conf/task/), a VMAS built-in
+# scenario (`+task=vmas/<scenario>`) or a PettingZoo env (`+task=pettingzoo/<env>`, e.g.
+# simple_spread from mpe2), `algorithm=<name>` a baseline or ablation (conf/algorithm/). Paper hyperparameters are the defaults.
 # Each section is read by one builder of torchrl_prd.training (named beside it).
 defaults:
   - _self_                # first: the algorithm and task files below override these values
@@ -12,7 +13,7 @@ device: cpu
 
 task:                     # the environment (make_task_env); embedded default: 4 paired agents
   name: paired_agents
-  n_agents: 4
+  n_agents: 4             # null: the scenario's own default
   max_steps: 25           # time limit (a truncation: values bootstrap)
   kwargs: {}              # extra scenario arguments (e.g. n_teams)
 
@@ -32,6 +33,8 @@ model:                    # the networks (make_actor, make_loss's critic)
     normalizer: softmax   # softmax | entmax15 | sparsemax (sparse: exact zeros in W)
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
+  ppo_critic:
+    num_cells: [128, 128] # MAPPO / IPPO's MultiAgentMLP critic
 
 algorithm:                # the loss, its value estimator and target critic: what every algorithm
   gamma: 0.99             # shares; conf/algorithm/<name>.yaml adds its own keys (make_loss)

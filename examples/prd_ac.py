@@ -3,11 +3,15 @@
     python examples/prd_ac.py                                  # small embedded default
     python examples/prd_ac.py +task=collision_v3               # PRD-AC on a paper task
     python examples/prd_ac.py +task=paired_agents task.n_agents=8 algorithm=coma
+    python examples/prd_ac.py +task=vmas/navigation algorithm=mappo     # any VMAS scenario
+    python examples/prd_ac.py +task=pettingzoo/simple_spread algorithm=ippo  # needs mpe2
     python examples/prd_ac.py -m seed=0,1,2,3,4 +task=social_dilemma algorithm=shared_ac
     python examples/prd_ac.py resume=outputs/.../checkpoints/iteration50.pt collector.iterations=600
 
 Algorithms (conf/algorithm/): prd_ac, shared_ac, greedy_ac, shared_ac_mc, global_gae,
-prd_soft_ac, prd_ppo, coma, coma_indiv. Each run writes its config, CSV logs (logs/),
+prd_soft_ac, prd_ppo, coma, coma_indiv, and the baselines mappo and ippo (TorchRL's
+ClipPPOLoss). Tasks from outside (VMAS built-in scenarios, PettingZoo envs) have no known
+influence graph: their runs log no relevance metrics. Each run writes its config, CSV logs (logs/),
 checkpoints (checkpoints/) and a progress bar. ``resume=<checkpoint or run dir>`` continues a
 run in its own directory: give the run's options again (only ``collector.iterations``,
 ``eval.*``, ``logger.*``, ``checkpoint.interval``, ``progress_bar`` and ``device`` may change).
@@ -23,7 +27,7 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from torchrl_prd.envs import influence_graph, task_info_keys
+from torchrl_prd.envs import known_influence_graph, task_info_keys
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
     build,
@@ -35,7 +39,12 @@ from torchrl_prd.training import (
     restore,
     start_batch,
 )
-from torchrl_prd.training.cli import exit_on_config_error, register_resolvers, run_cli
+from torchrl_prd.training.cli import (
+    exit_on_config_error,
+    register_external_tasks,
+    register_resolvers,
+    run_cli,
+)
 
 
 def train(cfg: DictConfig) -> dict[str, float]:
@@ -44,7 +53,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     # the command's, not the run directory's)
     run = restore(to_absolute_path(cfg.resume), cfg, collector=True) if cfg.resume else build(cfg)
     cfg = run.cfg
-    influence = influence_graph(run.env)
+    influence = known_influence_graph(run.env)  # None for a task from outside: no relevance
     info_keys = task_info_keys(cfg.task.name)
 
     # Logging: a resumed run appends to its own logs from the checkpoint's step on
@@ -79,7 +88,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
         elapsed, clock = time.perf_counter() - clock, time.perf_counter()
         metrics = episode_metrics(data, info_keys, prefix="train")
         metrics.update({f"train/{k}": v.mean().item() for k, v in terms.items()})
-        if isinstance(run.loss, PRDLoss):
+        if isinstance(run.loss, PRDLoss) and influence is not None:
             metrics.update(relevance_metrics(run.loss, data, influence))
         metrics.update(
             {
@@ -110,6 +119,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
 
 register_resolvers()  # before Hydra composes: a resumed run's hydra.run.dir is its own
+register_external_tasks()  # +task=vmas/<scenario>, +task=pettingzoo/<env>
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="prd_ac")

@@ -1,7 +1,8 @@
 """The paper's tasks (and an asymmetric one) as vectorised VMAS scenarios.
 
 ``make_env(task, num_envs=...)`` gives a TorchRL environment, ``make_pettingzoo_env(task)``
-a PettingZoo ``ParallelEnv``; ``influence_graph(env)`` returns the ground-truth
+a PettingZoo ``ParallelEnv``; ``make_env("vmas/<scenario>")`` / ``make_env("pettingzoo/<env>")``
+a task from outside (``external``); ``influence_graph(env)`` returns the ground-truth
 ``[M, M]`` graph (``[i, j]``: agent i's actions can change agent j's reward) and
 ``task_info_keys(task)`` the per-agent info names. Spawns draw from VMAS's own random
 state; ``get_vmas_rng_state`` / ``set_vmas_rng_state`` checkpoint it (see ``seeding``).
@@ -15,7 +16,16 @@ from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
 from torchrl_prd.envs.factory import Factory
 from torchrl_prd.envs.paired_agents import PairedAgents
 from torchrl_prd.envs.pettingzoo_env import make_pettingzoo_env, PRDParallelEnv
-from torchrl_prd.envs.registry import get_task, influence_graph, make_env, task_info_keys, TASKS
+from torchrl_prd.envs.external import external_task_names, is_external_task
+from torchrl_prd.envs.registry import (
+    check_task,
+    get_task,
+    influence_graph,
+    known_influence_graph,
+    make_env,
+    task_info_keys,
+    TASKS,
+)
 from torchrl_prd.envs.render import render_frame, write_gif
 from torchrl_prd.envs.seeding import get_vmas_rng_state, set_vmas_rng_state
 from torchrl_prd.envs.social_dilemma import SocialDilemma
@@ -32,9 +42,13 @@ __all__ = [
     "PairedAgents",
     "PointMassScenario",
     "SocialDilemma",
+    "check_task",
+    "external_task_names",
     "get_task",
     "get_vmas_rng_state",
     "influence_graph",
+    "is_external_task",
+    "known_influence_graph",
     "make_env",
     "make_pettingzoo_env",
     "render_frame",

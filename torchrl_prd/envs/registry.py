@@ -14,6 +14,10 @@ with discrete categorical actions, and adds two transforms:
 
 No task terminates on its own, so every environment of the batch resets at the same step
 and VMAS's vectorised reset is used.
+
+``make_env("vmas/<scenario>")`` and ``make_env("pettingzoo/<env>")`` build a task from outside
+this package (:mod:`~torchrl_prd.envs.external`) with the same transforms and layout; such a
+task has no known influence graph (:func:`known_influence_graph` gives ``None``).
 """
 from __future__ import annotations
 
@@ -22,12 +26,21 @@ from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEn
 
 from torchrl_prd.envs.base import check_int, PointMassScenario, scenario_of
 from torchrl_prd.envs.crossing import CollisionV1, CollisionV2, CollisionV3
+from torchrl_prd.envs.external import check_external_task, is_external_task, make_external_env
 from torchrl_prd.envs.factory import Factory
 from torchrl_prd.envs.paired_agents import PairedAgents
 from torchrl_prd.envs.social_dilemma import SocialDilemma
 from torchrl_prd.envs.vmas_env import PRDVmasEnv
 
-__all__ = ["TASKS", "get_task", "influence_graph", "make_env", "task_info_keys"]
+__all__ = [
+    "TASKS",
+    "check_task",
+    "get_task",
+    "influence_graph",
+    "known_influence_graph",
+    "make_env",
+    "task_info_keys",
+]
 
 #: Task name -> scenario class.
 TASKS: dict[str, type[PointMassScenario]] = {
@@ -44,9 +57,19 @@ def get_task(task: str) -> type[PointMassScenario]:
         raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}") from None
 
 
+def check_task(task: str) -> None:
+    """``ValueError`` unless ``task`` is a key of :data:`TASKS` or an installed external task
+    (``vmas/<scenario>``, ``pettingzoo/<env>``)."""
+    if is_external_task(task):
+        check_external_task(task)
+    else:
+        get_task(task)
+
+
 def task_info_keys(task: str) -> list[str]:
-    """Names of the per-agent infos ``("agents", "info", name)`` that ``task`` emits."""
-    return list(get_task(task).info_keys)
+    """Names of the per-agent infos ``("agents", "info", name)`` that ``task`` emits (none
+    logged for external tasks)."""
+    return [] if is_external_task(task) else list(get_task(task).info_keys)
 
 
 def make_env(
@@ -61,7 +84,8 @@ def make_env(
     """A batched TorchRL environment of one of the :data:`TASKS`.
 
     Args:
-        task (str): A key of :data:`TASKS`.
+        task (str): A key of :data:`TASKS`, ``"vmas/<scenario>"`` (a VMAS built-in scenario)
+            or ``"pettingzoo/<env>"`` (a PettingZoo parallel env, e.g. ``simple_spread``).
 
     Keyword Args:
         num_envs (int): Number of vectorised environments (the batch size ``[num_envs]``).
@@ -85,19 +109,26 @@ def make_env(
         >>> env.rollout(50)["next", "agents", "reward"].shape
         torch.Size([4, 50, 8, 1])
     """
-    scenario_cls = get_task(task)
     check_int("make_env", "num_envs", num_envs)
     check_int("make_env", "max_steps", max_steps)
-    base = PRDVmasEnv(
-        scenario=scenario_cls(),
-        num_envs=num_envs,
-        device=device,
-        continuous_actions=False,
-        categorical_actions=True,
-        max_steps=None,
-        seed=seed,
-        **task_kwargs,
-    )
+    if is_external_task(task):
+        base = make_external_env(
+            task, num_envs=num_envs, device=device, seed=seed, **task_kwargs
+        )
+    else:
+        scenario_cls = get_task(task)
+        if task_kwargs.get("n_agents", 0) is None:  # the scenario's default size
+            del task_kwargs["n_agents"]
+        base = PRDVmasEnv(
+            scenario=scenario_cls(),
+            num_envs=num_envs,
+            device=device,
+            continuous_actions=False,
+            categorical_actions=True,
+            max_steps=None,
+            seed=seed,
+            **task_kwargs,
+        )
     reward_key = ("agents", "reward")
     return TransformedEnv(
         base,
@@ -117,3 +148,12 @@ def influence_graph(env: EnvBase | PointMassScenario) -> torch.Tensor:
     ``PettingZooWrapper``), or a scenario.
     """
     return scenario_of(env).influence_graph()
+
+
+def known_influence_graph(env: EnvBase) -> torch.Tensor | None:
+    """:func:`influence_graph` of a task environment, ``None`` for a task without one (VMAS
+    built-in scenarios, PettingZoo envs): training then skips the relevance metrics."""
+    try:
+        return influence_graph(env)
+    except TypeError:  # no torchrl_prd scenario inside
+        return None

@@ -9,10 +9,12 @@ from torchrl_prd.training.builders import (
     make_actor,
     make_collector,
     make_loss,
+    make_ppo_critic,
     make_target_updater,
     make_task_env,
     make_threshold_schedule,
     start_batch,
+    with_agent_done,
 )
 from torchrl_prd.training.checkpoint import (
     CheckpointError,
@@ -39,6 +41,7 @@ from torchrl_prd.training.run import build, restore, stored_config, TrainingRun
 from torchrl_prd.training.schema import TrainingConfig
 from torchrl_prd.training.update import (
     fit_critic,
+    fixed_advantage,
     make_optimizers,
     NonFiniteLossError,
     optimise,
@@ -58,6 +61,7 @@ __all__ = [
     "evaluate",
     "find_checkpoint",
     "fit_critic",
+    "fixed_advantage",
     "flat_hparams",
     "frames_per_batch",
     "load_checkpoint",
@@ -65,6 +69,7 @@ __all__ = [
     "make_collector",
     "make_logger",
     "make_loss",
+    "make_ppo_critic",
     "make_optimizers",
     "make_target_updater",
     "make_task_env",
@@ -86,4 +91,5 @@ __all__ = [
     "update",
     "upgrade_config",
     "validate_config",
+    "with_agent_done",
 ]

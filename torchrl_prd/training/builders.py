@@ -6,9 +6,12 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
-from torchrl.objectives import LossModule, SoftUpdate
+from torchrl.modules import MultiAgentMLP
+from torchrl.objectives import ClipPPOLoss, LossModule, SoftUpdate, ValueEstimators
 
 from torchrl_prd.envs import make_env
 from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
@@ -19,12 +22,14 @@ __all__ = [
     "make_task_env",
     "make_actor",
     "make_loss",
+    "make_ppo_critic",
     "make_threshold_schedule",
     "make_target_updater",
     "make_collector",
     "critic_minibatches",
     "frames_per_batch",
     "start_batch",
+    "with_agent_done",
 ]
 
 
@@ -63,6 +68,8 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
     common: dict[str, Any] = dict(
         entropy_coeff=algo.entropy_coeff, critic_coeff=algo.critic_coeff
     )
+    if algo.loss == "ppo":
+        return _make_ppo_loss(cfg, env, actor, common)
     if algo.loss == "prd":
         critic = PRDCritic(
             n_agents=n_agents,
@@ -107,6 +114,64 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
     return loss
 
 
+def make_ppo_critic(cfg: DictConfig, env: EnvBase) -> TensorDictModule:
+    """MAPPO's / IPPO's critic: a :class:`~torchrl.modules.MultiAgentMLP` from
+    ``("agents", "observation")`` ``[*B, M, obs]`` to ``("agents", "state_value")`` ``[*B, M, 1]``.
+
+    Centralised (``algorithm.centralised_critic``), agent i's value reads every agent's
+    observation; decentralised, its own only. ``algorithm.share_critic_params`` gives all
+    agents one MLP (centralised, that MLP gives every agent the same value).
+    """
+    n_agents, obs_dim, _ = env_dims(env)
+    net = MultiAgentMLP(
+        n_agent_inputs=obs_dim,
+        n_agent_outputs=1,
+        n_agents=n_agents,
+        centralized=cfg.algorithm.centralised_critic,
+        share_params=cfg.algorithm.share_critic_params,
+        num_cells=list(cfg.model.ppo_critic.num_cells),
+        activation_class=torch.nn.Tanh,
+    )
+    return TensorDictModule(
+        net, in_keys=[("agents", "observation")], out_keys=[("agents", "state_value")]
+    ).to(cfg.device)
+
+
+def _make_ppo_loss(cfg: DictConfig, env: EnvBase, actor, common: dict) -> ClipPPOLoss:
+    """TorchRL's ClipPPOLoss on per-agent rewards, as in its multi-agent PPO tutorial: done and
+    terminated per agent (:func:`with_agent_done`), GAE per agent."""
+    algo = cfg.algorithm
+    loss = ClipPPOLoss(
+        actor,
+        make_ppo_critic(cfg, env),
+        clip_epsilon=algo.clip_epsilon,
+        normalize_advantage=False,  # over agents with different reward scales: not pooled
+        **common,
+    )
+    loss.set_keys(
+        reward=("agents", "reward"),
+        action=("agents", "action"),
+        sample_log_prob=("agents", "action_log_prob"),
+        value=("agents", "state_value"),
+        done=("agents", "done"),
+        terminated=("agents", "terminated"),
+    )
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=algo.gamma, lmbda=algo.gae_lambda)
+    return loss
+
+
+def with_agent_done(data: TensorDictBase) -> TensorDictBase:
+    """``data`` with ``("next", "agents", "done" | "terminated")`` ``[*B, M, 1]``: the root
+    flags expanded to every agent where the env gives none (VMAS), the layout of TorchRL's
+    multi-agent losses (MAPPO / IPPO's per-agent GAE needs done shaped like the reward)."""
+    reward_shape = data.get(("next", "agents", "reward")).shape
+    for name in ("done", "terminated"):
+        if ("next", "agents", name) not in data.keys(True):
+            flag = data.get(("next", name)).unsqueeze(-2).expand(reward_shape)
+            data.set(("next", "agents", name), flag.clone())
+    return data
+
+
 def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule | None:
     """ε from start to end over ``episodes`` episodes (paper: 0 -> 0.01 over 15k); PRD only.
 
@@ -145,7 +210,8 @@ def critic_minibatches(cfg: DictConfig) -> int:
 
 
 def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):
-    """A vectorised collector of ``iterations`` batches of whole episodes.
+    """A vectorised collector of ``iterations`` batches of whole episodes, done flags also
+    per agent (:func:`with_agent_done`).
 
     Call :func:`start_batch` before each batch: it fixes the batch's RNG stream and start
     states, so a resumed run collects exactly what an uninterrupted one would.
@@ -154,6 +220,7 @@ def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):
         frames_per_batch=frames_per_batch(cfg),
         total_frames=frames_per_batch(cfg) * iterations,
         device=cfg.device,
+        postproc=with_agent_done,
         auto_register_policy_transforms=False,  # the policy is stateless
     )
 

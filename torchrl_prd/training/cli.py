@@ -6,6 +6,9 @@ errors in one line.
 together) instead of a new one, and ``hydra.output_subdir: ${unless_resuming:.hydra}``, so that
 the run's ``.hydra/config.yaml`` stays the one it started with (each checkpoint stores the
 config it was written under); call :func:`register_resolvers` before Hydra composes.
+:func:`register_external_tasks` (also before) makes every VMAS built-in scenario and installed
+PettingZoo env a choice of the ``task`` group: ``+task=vmas/<scenario>``,
+``+task=pettingzoo/<env>``.
 
 A config error (an unknown or missing option, a bad value, an unknown config choice, a path
 that holds no checkpoint) is reported as one line without a traceback: :func:`run_cli` runs
@@ -22,10 +25,13 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from hydra.core.config_store import ConfigStore
 from hydra.errors import CompactHydraException, MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from torchrl_prd.envs import external_task_names
+from torchrl_prd.envs.external import EXTERNAL_TASK_DEFAULTS
 from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
 from torchrl_prd.training.config import ConfigError, unknown_key_message
 from torchrl_prd.training.schema import option_names
@@ -33,6 +39,7 @@ from torchrl_prd.training.schema import option_names
 __all__ = [
     "config_error_line",
     "exit_on_config_error",
+    "register_external_tasks",
     "register_resolvers",
     "resumed_run_dir_or",
     "run_cli",
@@ -63,6 +70,17 @@ def unless_resuming(value: str, *, _root_: DictConfig) -> str | None:
 def register_resolvers() -> None:
     OmegaConf.register_new_resolver("resumed_run_dir_or", resumed_run_dir_or, replace=True)
     OmegaConf.register_new_resolver("unless_resuming", unless_resuming, replace=True)
+
+
+def register_external_tasks() -> None:
+    """A ``task`` config for every external task (``task/vmas/<scenario>``,
+    ``task/pettingzoo/<env>``) in Hydra's ConfigStore, with its defaults
+    (:data:`~torchrl_prd.envs.external.EXTERNAL_TASK_DEFAULTS`)."""
+    store = ConfigStore.instance()
+    for task in external_task_names():
+        source, _, name = task.partition("/")
+        node = {"name": task, **EXTERNAL_TASK_DEFAULTS[source + "/"](name)}
+        store.store(group=f"task/{source}", name=name, node=node, package="task")
 
 
 def config_error_line(err: BaseException) -> str:

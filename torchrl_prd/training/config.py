@@ -21,7 +21,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_prd.envs import TASKS
+from torchrl_prd.envs import check_task, TASKS
 from torchrl_prd.objectives import PRD_MODES
 from torchrl_prd.training.schema import OPTIONAL, option_types, PRD_ONLY_KEYS
 
@@ -35,7 +35,7 @@ __all__ = [
     "validate_config",
 ]
 
-LOSSES = ("prd", "coma", "coma_indiv")
+LOSSES = ("prd", "coma", "coma_indiv", "ppo")
 
 
 class ConfigError(ValueError):
@@ -135,6 +135,8 @@ ADDED_SINCE = {
     "algorithm.keep_own_stream": False,
     "algorithm.relevance_threshold.per_agent": False,
 }
+# sections added since: a run saved before never used them, any value rebuilds it
+SECTIONS_ADDED_SINCE = {"model.ppo_critic": {"num_cells": [128, 128]}}
 _ABSENT = object()
 
 
@@ -167,7 +169,8 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
 
     Keys of earlier layouts move to their new names (:data:`MOVED`; the first layout's one
     critic width sets both critics), COMA configs drop the PRD-only keys they inherited, and
-    options added since (:data:`ADDED_SINCE`) get the value the run trained with (off). A
+    options added since (:data:`ADDED_SINCE`) get the value the run trained with (off), sections
+    added since (:data:`SECTIONS_ADDED_SINCE`, unused by such a run) their defaults. A
     config that is partly written (a run's few fields) stays partial. With ``warn``, a config
     that needed moving raises a :class:`FutureWarning` naming the old and new keys.
     """
@@ -198,6 +201,9 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
                 continue
             if isinstance(_get(tree, parent), dict) and _get(tree, key) is _ABSENT:
                 _set(tree, key, value)
+    for key, value in SECTIONS_ADDED_SINCE.items():
+        if isinstance(_get(tree, key.rpartition(".")[0]), dict) and _get(tree, key) is _ABSENT:
+            _set(tree, key, value)
     if warn and moved:
         warnings.warn(
             f"config keys of an earlier layout were moved: {', '.join(moved)}; "
@@ -221,6 +227,25 @@ def _in_unit_interval(cfg: DictConfig, path: str) -> None:
         raise ConfigError(f"{path}={value} must lie in [0, 1]")
 
 
+def _check_ppo(cfg: DictConfig) -> None:
+    algo = cfg.algorithm
+    if not 0 < algo.clip_epsilon < 1:
+        raise ConfigError(f"algorithm.clip_epsilon={algo.clip_epsilon} must be in (0, 1)")
+    _in_unit_interval(cfg, "algorithm.gae_lambda")
+    _positive_int(cfg, "algorithm.minibatches")
+    if algo.critic_lambda != algo.gae_lambda:
+        raise ConfigError(
+            f"algorithm.critic_lambda={algo.critic_lambda} must equal algorithm.gae_lambda="
+            f"{algo.gae_lambda} for algorithm.loss=ppo: ClipPPOLoss's critic targets are GAE's "
+            "λ-returns"
+        )
+    if algo.target_update_tau is not None:
+        raise ConfigError(
+            "algorithm.target_update_tau must be null for algorithm.loss=ppo: ClipPPOLoss "
+            "bootstraps from its online critic"
+        )
+
+
 def validate_config(cfg: DictConfig) -> DictConfig:
     """``cfg`` checked (and in today's layout, see :func:`upgrade_config`), or a
     :class:`ConfigError` naming the option at fault: an unknown or missing option, a value
@@ -232,8 +257,13 @@ def validate_config(cfg: DictConfig) -> DictConfig:
         raise ConfigError(f"algorithm.loss={loss!r} is unknown; available: {list(LOSSES)}")
     _check_options(OmegaConf.to_container(cfg, resolve=True))
     algo = cfg.algorithm
-    if cfg.task.name not in TASKS:
-        raise ConfigError(f"task.name={cfg.task.name!r} is unknown; available: {sorted(TASKS)}")
+    try:
+        check_task(cfg.task.name)
+    except ValueError as err:
+        raise ConfigError(
+            f"task.name={cfg.task.name!r} is unknown; available: {sorted(TASKS)}, "
+            f"vmas/<scenario> or pettingzoo/<env> ({err})"
+        ) from None
     if algo.loss == "prd":
         if algo.mode not in PRD_MODES:
             raise ConfigError(f"algorithm.mode={algo.mode!r} must be one of {list(PRD_MODES)}")
@@ -243,6 +273,8 @@ def validate_config(cfg: DictConfig) -> DictConfig:
         if algo.clip_epsilon is not None and not 0 < algo.clip_epsilon < 1:
             raise ConfigError(f"algorithm.clip_epsilon={algo.clip_epsilon} must be in (0, 1)")
         _in_unit_interval(cfg, "algorithm.gae_lambda")
+    elif algo.loss == "ppo":
+        _check_ppo(cfg)
     elif algo.target_update_tau is None:
         raise ConfigError(
             f"algorithm.target_update_tau must be set for algorithm.loss={algo.loss}: its "
@@ -250,7 +282,9 @@ def validate_config(cfg: DictConfig) -> DictConfig:
         )
     for path in ("algorithm.critic_lambda", "algorithm.gamma"):
         _in_unit_interval(cfg, path)
-    for path in ("task.n_agents", "task.max_steps", "collector.num_envs",
+    if cfg.task.n_agents is not None:
+        _positive_int(cfg, "task.n_agents")
+    for path in ("task.max_steps", "collector.num_envs",
                  "collector.num_workers", "collector.iterations", "algorithm.epochs"):
         _positive_int(cfg, path)
     _positive_int(cfg, "optim.critic_minibatch_episodes", minimum=0)

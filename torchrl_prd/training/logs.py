@@ -18,7 +18,9 @@ __all__ = ["experiment_name", "make_logger", "drop_scalars_after"]
 
 
 def experiment_name(cfg: DictConfig) -> str:
-    return f"{cfg.task.name}_{cfg.algorithm.name}_seed{cfg.seed}"
+    """``<task>_<algorithm>_seed<k>``, one folder name (``vmas/navigation`` as ``vmas-navigation``)."""
+    task = cfg.task.name.replace("/", "-")
+    return f"{task}_{cfg.algorithm.name}_seed{cfg.seed}"
 
 
 def make_logger(cfg: DictConfig, *, state: dict[str, Any] | None = None, step: int = 0) -> Logger:

@@ -94,6 +94,7 @@ class TrainingRun:
         return update(
             self.loss, data, self.actor_optim, self.critic_optim,
             max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
+            minibatches=cfg.algorithm.get("minibatches", 1),  # PPO's option (MAPPO, IPPO)
             critic_minibatches=critic_minibatches(cfg),
             target_updater=self.target_updater, threshold=self.threshold,
         )

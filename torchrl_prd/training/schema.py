@@ -3,7 +3,8 @@
 :class:`TrainingConfig` is the schema :func:`~torchrl_prd.training.validate_config` checks a
 config against (an unknown, missing or mistyped option fails before anything is built); the
 ``algorithm`` section is :class:`PRDAlgorithmConfig` for the PRD family
-(``algorithm.loss: prd``) and :class:`AlgorithmConfig` for COMA's. The values themselves live
+(``algorithm.loss: prd``), :class:`PPOAlgorithmConfig` for MAPPO / IPPO (``algorithm.loss: ppo``)
+and :class:`AlgorithmConfig` for COMA's. The values themselves live
 in ``conf/`` (``conf/prd_ac.yaml`` and its groups), not here.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any, Optional
 __all__ = [
     "AlgorithmConfig",
     "OPTIONAL",
+    "PPOAlgorithmConfig",
     "PRD_ONLY_KEYS",
     "PRDAlgorithmConfig",
     "TrainingConfig",
@@ -26,8 +28,8 @@ __all__ = [
 
 @dataclass
 class TaskConfig:
-    name: str  # a task of torchrl_prd.envs.TASKS
-    n_agents: int
+    name: str  # a task of torchrl_prd.envs.TASKS, vmas/<scenario> or pettingzoo/<env>
+    n_agents: Optional[int]  # null: the scenario's own default
     max_steps: int  # the time limit (a truncation)
     kwargs: dict  # extra scenario arguments, free-form
 
@@ -55,10 +57,16 @@ class COMACriticConfig:
 
 
 @dataclass
+class PPOCriticConfig:
+    num_cells: list[int]  # the MultiAgentMLP critic of MAPPO / IPPO
+
+
+@dataclass
 class ModelConfig:
     actor_cells: list[int]
     prd_critic: PRDCriticConfig
     coma_critic: COMACriticConfig
+    ppo_critic: PPOCriticConfig
 
 
 @dataclass
@@ -93,6 +101,17 @@ class PRDAlgorithmConfig(AlgorithmConfig):
     gae_lambda: float  # λ of the pairwise GAE advantages
     clip_epsilon: Optional[float]
     relevance_threshold: ThresholdScheduleConfig
+
+
+@dataclass
+class PPOAlgorithmConfig(AlgorithmConfig):
+    """MAPPO / IPPO: TorchRL's ClipPPOLoss with a MultiAgentMLP critic (``algorithm.loss: ppo``)."""
+
+    centralised_critic: bool  # true: every agent's value reads every observation (MAPPO)
+    share_critic_params: bool  # one critic MLP for all agents
+    gae_lambda: float  # λ of GAE; its λ-returns are the critic's targets (= critic_lambda)
+    clip_epsilon: float
+    minibatches: int  # random minibatches of frames per epoch
 
 
 @dataclass
@@ -131,7 +150,7 @@ class TrainingConfig:
     task: TaskConfig
     collector: CollectorConfig
     model: ModelConfig
-    algorithm: AlgorithmConfig  # PRDAlgorithmConfig for the PRD family
+    algorithm: AlgorithmConfig  # PRD/PPOAlgorithmConfig for the PRD and PPO families
     optim: OptimConfig
     eval: EvalConfig
     checkpoint: CheckpointConfig
@@ -151,12 +170,16 @@ def option_names(loss: str = "prd") -> list[str]:
     return sorted(option_types({"algorithm": {"loss": loss}}))
 
 
+# the algorithm sections with options of their own, by ``algorithm.loss``
+ALGORITHM_SCHEMAS = {"prd": PRDAlgorithmConfig, "ppo": PPOAlgorithmConfig}
+
+
 def _option_types(schema: type, tree: Any, prefix: str = "") -> dict[str, Any]:
     out = {}
     for name, kind in typing.get_type_hints(schema).items():
         section = tree.get(name) if isinstance(tree, dict) else None
-        if kind is AlgorithmConfig and isinstance(section, dict) and section.get("loss") == "prd":
-            kind = PRDAlgorithmConfig
+        if kind is AlgorithmConfig and isinstance(section, dict):
+            kind = ALGORITHM_SCHEMAS.get(section.get("loss"), kind)
         if dataclasses.is_dataclass(kind):
             out.update(_option_types(kind, section, f"{prefix}{name}."))
         else:

@@ -11,7 +11,14 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
-__all__ = ["NonFiniteLossError", "fit_critic", "make_optimizers", "optimise", "update"]
+__all__ = [
+    "NonFiniteLossError",
+    "fit_critic",
+    "fixed_advantage",
+    "make_optimizers",
+    "optimise",
+    "update",
+]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -29,6 +36,25 @@ def make_optimizers(loss: LossModule, actor_lr: float, critic_lr: float):
     return actor, critic
 
 
+def fixed_advantage(loss: LossModule, data: TensorDictBase) -> TensorDictBase:
+    """A shallow copy of ``data`` with the advantages (and critic targets) of the current
+    critic, which the loss then reuses: fixed across epochs and minibatches, as in PPO.
+
+    PRD's losses compute them with ``compute_advantage``; TorchRL's PPO losses with their value
+    estimator on the detached critic, as their ``forward`` does when none is given.
+    """
+    if hasattr(loss, "compute_advantage"):
+        return loss.compute_advantage(data)
+    data = data.clone(False)
+    with torch.no_grad():
+        loss.value_estimator(
+            data,
+            params=loss.critic_network_params.detach(),
+            target_params=loss.target_critic_network_params,
+        )
+    return data
+
+
 def optimise(
     loss: LossModule,
     data: TensorDictBase,
@@ -37,25 +63,38 @@ def optimise(
     *,
     max_grad_norm: float,
     epochs: int = 1,
+    minibatches: int = 1,
 ) -> TensorDictBase:
-    """``epochs`` full-batch updates on ``data``; returns the first epoch's loss terms.
+    """``epochs`` passes over ``data``, each one step per minibatch; returns the first step's
+    loss terms.
 
-    ``loss_objective + loss_entropy`` train the actor, ``loss_critic`` the critic (each term
-    only reaches its own network's parameters, so one backward pass serves both). Raises
-    :class:`NonFiniteLossError` before stepping if any term is not finite.
+    With ``minibatches > 1`` each epoch splits ``data``'s frames at random into that many
+    minibatches (after :func:`fixed_advantage`: a frame carries its advantage, the time axis is
+    no longer needed). ``loss_objective + loss_entropy`` train the actor, ``loss_critic`` the
+    critic (each term only reaches its own network's parameters, so one backward pass serves
+    both). Raises :class:`NonFiniteLossError` before stepping if any term is not finite.
     """
-    if epochs > 1 and hasattr(loss, "compute_advantage"):
-        data = loss.compute_advantage(data)  # fixed across epochs, as in PPO
+    if minibatches < 1:
+        raise ValueError(f"minibatches must be >= 1, got {minibatches}")
+    if epochs > 1 or minibatches > 1:
+        data = fixed_advantage(loss, data)
     first = None
     for _ in range(epochs):
-        terms = loss(data)
-        _check_finite(terms)
-        actor_optim.zero_grad(set_to_none=True)
-        critic_optim.zero_grad(set_to_none=True)
-        (terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]).backward()
-        for optim in (actor_optim, critic_optim):
-            _clipped_step(optim, max_grad_norm)
-        first = terms.detach() if first is None else first
+        if minibatches == 1:
+            batches = (data,)
+        else:
+            frames = data.reshape(-1)
+            order = torch.randperm(frames.shape[0], device=frames.device)
+            batches = tuple(frames[index] for index in order.tensor_split(minibatches))
+        for batch in batches:
+            terms = loss(batch)
+            _check_finite(terms)
+            actor_optim.zero_grad(set_to_none=True)
+            critic_optim.zero_grad(set_to_none=True)
+            (terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]).backward()
+            for optim in (actor_optim, critic_optim):
+                _clipped_step(optim, max_grad_norm)
+            first = terms.detach() if first is None else first
     return first
 
 
@@ -118,6 +157,7 @@ def update(
     *,
     max_grad_norm: float,
     epochs: int = 1,
+    minibatches: int = 1,
     critic_minibatches: int = 0,
     target_updater=None,
     threshold=None,
@@ -132,7 +172,8 @@ def update(
     in ``data`` (the paper schedules ε over episodes).
     """
     terms = optimise(
-        loss, data, actor_optim, critic_optim, max_grad_norm=max_grad_norm, epochs=epochs
+        loss, data, actor_optim, critic_optim, max_grad_norm=max_grad_norm, epochs=epochs,
+        minibatches=minibatches,
     )
     if target_updater is not None:
         target_updater.step()
