@@ -1,10 +1,10 @@
-"""Train PRD-AC (Freed et al., RA-L 2022) or one of its baselines on a paper task.
+"""Train PRD-AC (Freed et al., RA-L 2022) or a baseline on a paper task, a VMAS or a PettingZoo task.
 
     python examples/prd_ac.py                                  # small embedded default
     python examples/prd_ac.py +task=collision_v3               # PRD-AC on a paper task
     python examples/prd_ac.py +task=paired_agents task.n_agents=8 algorithm=coma
     python examples/prd_ac.py +task=vmas/navigation algorithm=mappo     # any VMAS scenario
-    python examples/prd_ac.py +task=pettingzoo/simple_spread algorithm=ippo  # needs mpe2
+    python examples/prd_ac.py +task=pettingzoo/simple_spread +task.kwargs.N=4 algorithm=ippo
     python examples/prd_ac.py -m seed=0,1,2,3,4 +task=social_dilemma algorithm=shared_ac
     python examples/prd_ac.py resume=outputs/.../checkpoints/iteration50.pt collector.iterations=600
 

@@ -5,6 +5,8 @@
     python examples/reproduce.py fig4 [--scale ...]    # gradient variance, PRD vs Shared
     python examples/reproduce.py relevance [...]      # relevant-set recovery plots
     python examples/reproduce.py paired30 [...]       # PRD vs Shared at M = 30, long runs + Fig. 4
+    python examples/reproduce.py baselines [...]      # PRD-AC, prd_ppo, MAPPO, IPPO: a table
+    python examples/reproduce.py table SUMMARY.csv --out TABLE.md  # a summary CSV as a table
     python examples/reproduce.py fig2 --dry-run        # print the commands only
     python examples/reproduce.py fig2 --tasks paired_agents,factory --algorithms prd_ac,shared_ac
 
@@ -16,6 +18,10 @@ of ``fig2`` at CPU scale (same task size and settings), ``fig4`` the Shared-AC r
 checkpoints, ``relevance`` the PRD-AC runs' logs: run ``fig2`` first. ``paired30`` is
 self-contained: PRD-AC and Shared-AC on paired agents at the paper's M = 30 for 10 240
 episodes (3 seeds at CPU scale), then the gradient-variance ratio along the Shared-AC run.
+``baselines`` is self-contained too: PRD-AC and ``prd_ppo`` next to the users' baselines MAPPO
+and IPPO (TorchRL's ClipPPOLoss, same actor) on the paper's tasks and two tasks from outside
+(VMAS navigation, PettingZoo/mpe2 simple_spread), ending in ``baselines.md``: final team reward,
+mean ± std across seeds, one row per task and one column per algorithm.
 
 Scales (``docs/results.md`` lists the exact numbers):
 
@@ -27,6 +33,7 @@ Scales (``docs/results.md`` lists the exact numbers):
 from __future__ import annotations
 
 import argparse
+import csv
 import shlex
 import subprocess
 import sys
@@ -47,10 +54,15 @@ FIG2_TASKS = ["paired_agents", "collision_v1", "collision_v2", "collision_v3", "
               "factory"]
 FIG2_ALGORITHMS = "prd_ac,shared_ac,greedy_ac,coma"
 FIG3_EXTRA = "shared_ac_mc,global_gae,coma_indiv"
-FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30")
+BASELINE_TASKS = [*FIG2_TASKS, "vmas/navigation", "pettingzoo/simple_spread"]
+BASELINE_ALGORITHMS = "prd_ac,prd_ppo,mappo,ippo"
+# the external tasks at their own default sizes, written out so that runs group by size
+EXTERNAL_SIZES = {"vmas/navigation": 4, "pettingzoo/simple_spread": 3}
+FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30", "baselines")
 RELEVANCE_METRICS = ("precision", "recall", "influencer_mass", "top1_accuracy", "set_size")
-# algorithms outside the PRD family: no ε schedule to rescale (conf/algorithm/coma*.yaml)
-WITHOUT_THRESHOLD = {"coma", "coma_indiv"}
+# algorithms outside the PRD family: no ε schedule to rescale (conf/algorithm/coma*.yaml,
+# mappo.yaml, ippo.yaml)
+WITHOUT_THRESHOLD = {"coma", "coma_indiv", "mappo", "ippo"}
 
 
 def task_size(task: str, scale: dict) -> list[str]:
@@ -58,6 +70,8 @@ def task_size(task: str, scale: dict) -> list[str]:
         return [f"task.n_agents={scale['paired']}"]
     if task == "collision_v3":
         return [f"task.n_agents={scale['v3']}"]
+    if task in EXTERNAL_SIZES:
+        return [f"task.n_agents={EXTERNAL_SIZES[task]}"]
     return []
 
 
@@ -129,7 +143,62 @@ def commands(figure: str, scale: dict, out: Path, tasks: list[str] | None = None
                          "--csv", str(runs / "reward_summary.csv"), "--smooth", "5"),
             variance_command(runs / "paired_agents" / "shared_ac" / "seed0", runs / "fig4"),
         ]
+    if figure == "baselines":
+        runs = out / "baselines"
+        summary = runs / "baselines_summary.csv"
+        return [
+            *[command for task in tasks or BASELINE_TASKS
+              for command in train_commands(task, algorithms or BASELINE_ALGORITHMS, scale, runs)],
+            plot_command(str(runs), "--out", str(runs / "baselines.png"), "--csv", str(summary),
+                         "--smooth", "5"),
+            [sys.executable, str(Path(__file__).resolve()), "table", str(summary),
+             "--out", str(runs / "baselines.md")],
+        ]
     raise SystemExit(f"unknown figure {figure!r}; choose one of {FIGURES}")
+
+
+def summary_table(rows: list[dict[str, str]]) -> str:
+    """A Markdown table of ``plot.py --csv`` rows: one row per task (and size), one column per
+    algorithm (the PRD family first), cells ``mean ± std (seeds)`` of the final team reward."""
+    preferred = BASELINE_ALGORITHMS.split(",")
+    algorithms = sorted(
+        dict.fromkeys(row["algorithm"] for row in rows),
+        key=lambda name: preferred.index(name) if name in preferred else len(preferred),
+    )
+    tasks = list(dict.fromkeys((row["task"], row["n_agents"]) for row in rows))
+    cells = {
+        (row["task"], row["n_agents"], row["algorithm"]):
+            f"{float(row['mean']):.3f} ± {float(row['std']):.3f} ({row['seeds']})"
+        for row in rows
+    }
+    lines = [
+        "| task | M | " + " | ".join(algorithms) + " |",
+        "|---|---|" + "---|" * len(algorithms),
+    ]
+    for task, n_agents in tasks:
+        values = [cells.get((task, n_agents, algorithm), "–") for algorithm in algorithms]
+        lines.append(f"| {task} | {n_agents} | " + " | ".join(values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_table(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(
+        prog="reproduce.py table",
+        description="A plot.py --csv summary as a task x algorithm Markdown table.",
+    )
+    parser.add_argument("summary", type=Path, help="CSV written by plot.py --csv")
+    parser.add_argument("--out", type=Path, required=True, help="Markdown file to write")
+    args = parser.parse_args(argv)
+    if not args.summary.is_file():
+        parser.error(f"{args.summary}: no such file")
+    with open(args.summary, newline="") as f:
+        rows = list(csv.DictReader(f))
+    missing = {"task", "n_agents", "algorithm", "seeds", "mean", "std"} - set(rows[0] if rows else ())
+    if missing:
+        parser.error(f"{args.summary}: not a plot.py --csv summary (no {', '.join(sorted(missing))})")
+    table = summary_table(rows)
+    args.out.write_text(table)
+    print(table, end="")
 
 
 def variance_command(run: Path, out: Path) -> list[str]:
@@ -138,17 +207,23 @@ def variance_command(run: Path, out: Path) -> list[str]:
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["table"]:
+        return write_table(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("figure", choices=FIGURES)
     parser.add_argument("--scale", choices=sorted(SCALES), default="cpu")
     parser.add_argument("--out", type=Path, default=Path("results"))
-    parser.add_argument("--tasks", default=None, help=f"comma-separated subset of {FIG2_TASKS}")
+    parser.add_argument("--tasks", default=None, help=f"comma-separated subset of {FIG2_TASKS} "
+                        "(baselines: also vmas/<scenario>, pettingzoo/<env>)")
     parser.add_argument("--algorithms", default=None, help="comma-separated algorithm names")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds (e.g. 0,1,2)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     args = parser.parse_args()
     tasks = args.tasks.split(",") if args.tasks else None
-    unknown = sorted(set(tasks or ()) - set(FIG2_TASKS))
+    known = set(FIG2_TASKS)
+    if args.figure == "baselines":  # the example checks which external tasks exist
+        known |= {task for task in tasks or () if task.startswith(("vmas/", "pettingzoo/"))}
+    unknown = sorted(set(tasks or ()) - known)
     if unknown:
         parser.error(f"unknown tasks {unknown}; choose from {FIG2_TASKS}")
     scale = dict((PAIRED30 if args.figure == "paired30" else SCALES)[args.scale])

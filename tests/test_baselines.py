@@ -131,3 +131,34 @@ def test_agent_done_stops_the_per_agent_advantage_at_the_episode_end():
 def test_ppo_options_are_checked(override, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
         validate_config(tiny_config("algorithm=mappo", override))
+
+
+@pytest.fixture(scope="module")
+def reproduce():
+    spec = importlib.util.spec_from_file_location("reproduce", SCRIPT.parent / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_reproduce_baselines_trains_all_four_and_ends_in_a_table(reproduce, tmp_path):
+    scale = reproduce.SCALES["cpu"]
+    commands = reproduce.commands("baselines", scale, tmp_path, ["vmas/navigation"])
+    algorithms = [arg for command in commands for arg in command if arg.startswith("algorithm=")]
+    assert algorithms == ["algorithm=prd_ac,prd_ppo", "algorithm=mappo,ippo"]  # ε only for PRD
+    assert "task.n_agents=4" in commands[0]  # runs of one size group together
+    runs = tmp_path / "baselines"
+    assert commands[-1][2:] == ["table", str(runs / "baselines_summary.csv"),
+                                "--out", str(runs / "baselines.md")]
+    rows = [
+        {"task": task, "n_agents": "4", "algorithm": algorithm, "seeds": "3", "mean": mean,
+         "std": "0.5"}
+        for task, algorithm, mean in [("factory", "prd_ac", "2"), ("factory", "mappo", "1"),
+                                      ("vmas/navigation", "mappo", "-1.25")]
+    ]
+    assert reproduce.summary_table(rows).splitlines() == [
+        "| task | M | prd_ac | mappo |",
+        "|---|---|---|---|",
+        "| factory | 4 | 2.000 ± 0.500 (3) | 1.000 ± 0.500 (3) |",
+        "| vmas/navigation | 4 | – | -1.250 ± 0.500 (3) |",
+    ]

@@ -51,8 +51,8 @@ def test_vmas_scenario_trains_prd_with_per_agent_rewards(train, tmp_path, monkey
 def test_pettingzoo_mpe_task_trains_mappo(train, tmp_path, monkeypatch):
     pytest.importorskip("mpe2")
     monkeypatch.chdir(tmp_path)
-    cfg = tiny_config("+task=pettingzoo/simple_spread", "task.n_agents=null",
-                      "task.max_steps=5", "+task.kwargs.N=2", "algorithm=mappo")
+    cfg = tiny_config("+task=pettingzoo/simple_spread", "task.max_steps=5", "+task.kwargs.N=2",
+                      "algorithm=mappo")  # task.n_agents=2 checks the env's size
     metrics = train_and_restore(train, cfg, tmp_path)
     assert "train/clip_fraction" in metrics
 
@@ -81,7 +81,7 @@ def test_mpe_time_limit_follows_the_task():
         ("vmas/navigationn", {}, "unknown VMAS scenario 'navigationn'; did you mean navigation"),
         ("vmas/navigation", {"continuous_actions": True}, "continuous_actions=True is not"),
         ("vmas/simple_adversary", {}, "of the same size for every agent"),
-        ("pettingzoo/simple_spread", {"n_agents": 2}, "task.n_agents must be null"),
+        ("pettingzoo/simple_spread", {"n_agents": 2}, "task.n_agents=2 but the env has 3"),
     ],
 )
 def test_unsupported_external_tasks_fail_clearly(task, kwargs, message):

@@ -138,9 +138,9 @@ def make_external_env(
     """The base env of an external ``task`` (before the time limit and return transforms of
     :func:`~torchrl_prd.envs.make_env`), batch ``[num_envs]``, checked to be in our layout.
 
-    ``n_agents`` is VMAS's ``n_agents`` argument (``None``: the scenario's default); PettingZoo
+    ``n_agents`` is VMAS's ``n_agents`` argument (``None``: the scenario's default). PettingZoo
     envs size themselves through their own arguments in ``task_kwargs`` (``N`` for
-    ``simple_spread``).
+    ``simple_spread``). ``n_agents``, when given, must match the env's size.
     """
     check_external_task(task)
     if task_kwargs.get("continuous_actions"):
@@ -164,11 +164,6 @@ def make_external_env(
             **task_kwargs,
         )
     else:
-        if n_agents is not None:
-            raise ValueError(
-                f"{task}: task.n_agents must be null for PettingZoo envs; set the env's own "
-                "size argument in task.kwargs (e.g. N for simple_spread)"
-            )
         module = importlib.import_module(_pettingzoo_modules()[task[len(PETTINGZOO):]])
 
         def create() -> PettingZooWrapper:
@@ -184,6 +179,13 @@ def make_external_env(
         if seed is not None:
             env.set_seed(seed)
     _check_layout(task, env)
+    size = env.observation_spec[GROUP, "observation"].shape[-2]
+    if n_agents is not None and n_agents != size:
+        raise ValueError(
+            f"{task}: task.n_agents={n_agents} but the env has {size} agents (PettingZoo envs "
+            "size themselves through their own argument in task.kwargs, e.g. N for "
+            "simple_spread; some VMAS scenarios have a fixed size): set it, or task.n_agents=null"
+        )
     return env
 
 
