@@ -1,4 +1,4 @@
-"""Train PRD-AC (Freed et al., RA-L 2022) or a baseline on a paper task, a VMAS or a PettingZoo task.
+"""Train PRD-AC (Freed et al., RA-L 2022) or a baseline on a paper, VMAS or PettingZoo task.
 
     python examples/prd_ac.py                                  # small embedded default
     python examples/prd_ac.py +task=collision_v3               # PRD-AC on a paper task

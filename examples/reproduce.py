@@ -193,9 +193,10 @@ def write_table(argv: list[str]) -> None:
         parser.error(f"{args.summary}: no such file")
     with open(args.summary, newline="") as f:
         rows = list(csv.DictReader(f))
-    missing = {"task", "n_agents", "algorithm", "seeds", "mean", "std"} - set(rows[0] if rows else ())
+    columns = set(rows[0]) if rows else set()
+    missing = sorted({"task", "n_agents", "algorithm", "seeds", "mean", "std"} - columns)
     if missing:
-        parser.error(f"{args.summary}: not a plot.py --csv summary (no {', '.join(sorted(missing))})")
+        parser.error(f"{args.summary}: not a plot.py --csv summary (no {', '.join(missing)})")
     table = summary_table(rows)
     args.out.write_text(table)
     print(table, end="")

@@ -162,3 +162,9 @@ def test_reproduce_baselines_trains_all_four_and_ends_in_a_table(reproduce, tmp_
         "| factory | 4 | 2.000 ± 0.500 (3) | 1.000 ± 0.500 (3) |",
         "| vmas/navigation | 4 | – | -1.250 ± 0.500 (3) |",
     ]
+
+
+def test_configs_saved_before_the_ppo_critic_still_validate():
+    cfg = tiny_config()
+    del cfg.model["ppo_critic"]  # as runs of the PRD family were saved until now
+    assert validate_config(cfg).model.ppo_critic.num_cells == [128, 128]

@@ -18,7 +18,7 @@ __all__ = ["experiment_name", "make_logger", "drop_scalars_after"]
 
 
 def experiment_name(cfg: DictConfig) -> str:
-    """``<task>_<algorithm>_seed<k>``, one folder name (``vmas/navigation`` as ``vmas-navigation``)."""
+    """``<task>_<algorithm>_seed<k>`` as one folder name (task ``vmas/x`` as ``vmas-x``)."""
     task = cfg.task.name.replace("/", "-")
     return f"{task}_{cfg.algorithm.name}_seed{cfg.seed}"
 
