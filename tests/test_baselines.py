@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import tiny_config
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.objectives import ClipPPOLoss
 
@@ -165,6 +166,6 @@ def test_reproduce_baselines_trains_all_four_and_ends_in_a_table(reproduce, tmp_
 
 
 def test_configs_saved_before_the_ppo_critic_still_validate():
-    cfg = tiny_config()
-    del cfg.model["ppo_critic"]  # as runs of the PRD family were saved until now
-    assert validate_config(cfg).model.ppo_critic.num_cells == [128, 128]
+    saved = OmegaConf.to_container(tiny_config())
+    del saved["model"]["ppo_critic"]  # as runs of the PRD family were saved until now
+    assert validate_config(OmegaConf.create(saved)).model.ppo_critic.num_cells == [128, 128]
