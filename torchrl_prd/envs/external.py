@@ -111,7 +111,7 @@ def check_external_task(task: str) -> None:
 
 
 # the task section of `+task=vmas/<scenario>` and `+task=pettingzoo/<env>` (conf/prd_ac.yaml):
-# the scenario's own agent count, a truncating time limit; MPE's own limit follows ours
+# the scenario's own agent count, a truncating time limit; PettingZoo's own limit follows ours
 EXTERNAL_TASK_DEFAULTS: dict[str, Callable[[str], dict]] = {
     VMAS: lambda scenario: {
         "n_agents": None,
@@ -121,7 +121,7 @@ EXTERNAL_TASK_DEFAULTS: dict[str, Callable[[str], dict]] = {
     PETTINGZOO: lambda env: {
         "n_agents": None,
         "max_steps": 25,
-        "kwargs": {"max_cycles": "${task.max_steps}"} if env.startswith("simple") else {},
+        "kwargs": {"max_cycles": "${task.max_steps}"},  # MPE, SISL and Butterfly envs take it
     },
 }
 
@@ -196,12 +196,12 @@ def _check_layout(task: str, env: EnvBase) -> None:
     if groups:
         raise ValueError(f"{task}: expected one agent group {GROUP!r}, also got {groups}")
     observation = env.observation_spec.get((GROUP, "observation"), None)
-    if observation is None or not isinstance(observation.shape[-1], int) or (
-        observation.shape[-1] < 0
-    ):
+    vector = len(env.batch_size) + 2  # [*B, M, obs]
+    if observation is None or len(observation.shape) != vector or observation.shape[-1] < 0:
+        got = "none" if observation is None else tuple(observation.shape)  # -1: sizes differ
         raise ValueError(
             f"{task}: expected one observation vector per agent at ({GROUP!r}, 'observation') "
-            "of the same size for every agent"
+            f"[*B, M, obs], of the same size for every agent; got {got}"
         )
     action = env.full_action_spec[GROUP, "action"]
     if not hasattr(action.space, "n"):
