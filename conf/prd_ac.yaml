@@ -16,6 +16,7 @@ task:                     # the environment (make_task_env); embedded default: 4
   n_agents: 4             # null: the scenario's own default
   max_steps: 25           # time limit (a truncation: values bootstrap)
   kwargs: {}              # extra scenario arguments (e.g. n_teams)
+  continuous_actions: false  # true: forces 5u, u in [-1, 1]^2 (built-in tasks; PRD and PPO families)
 
 collector:                # make_collector
   num_envs: 32            # vectorised VMAS envs = episodes per iteration

@@ -16,6 +16,7 @@ from torchrl.objectives import ClipPPOLoss, LossModule, SoftUpdate, ValueEstimat
 from torchrl_prd.envs import make_env
 from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
 from torchrl_prd.objectives import COMAIndivLoss, COMALoss, LinearSchedule, PRDLoss
+from torchrl_prd.training.config import ConfigError
 
 __all__ = [
     "env_dims",
@@ -42,22 +43,36 @@ def make_task_env(cfg: DictConfig, *, num_envs: int, seed: int | None) -> EnvBas
         seed=seed,
         max_steps=cfg.task.max_steps,
         n_agents=cfg.task.n_agents,
+        continuous_actions=cfg.task.continuous_actions,
         **cfg.task.kwargs,
     )
 
 
 def env_dims(env: EnvBase) -> tuple[int, int, int]:
-    """``(n_agents, observation_dim, n_actions)`` of a task environment."""
+    """``(n_agents, observation_dim, n_actions)`` of a task environment (``n_actions``: the
+    action vector's size for continuous actions)."""
     n_agents, obs_dim = env.observation_spec["agents", "observation"].shape[-2:]
-    n_actions = env.full_action_spec["agents", "action"].space.n
+    spec = env.full_action_spec["agents", "action"]
+    n_actions = spec.shape[-1] if has_continuous_actions(env) else spec.space.n
     return int(n_agents), int(obs_dim), int(n_actions)
 
 
+def has_continuous_actions(env: EnvBase) -> bool:
+    """Whether the env's ``("agents", "action")`` is a bounded real vector (else categorical)."""
+    return not hasattr(env.full_action_spec["agents", "action"].space, "n")
+
+
 def make_actor(cfg: DictConfig, env: EnvBase):
-    """The paper's shared-parameter actor over [own obs, others' obs]."""
+    """The paper's shared-parameter actor over [own obs, others' obs]; a TanhNormal over the
+    env's action bounds for continuous actions."""
     n_agents, obs_dim, n_actions = env_dims(env)
+    bounds = {}
+    if has_continuous_actions(env):
+        space = env.full_action_spec["agents", "action"].space
+        bounds = dict(continuous_actions=True, action_low=space.low.flatten()[0].item(),
+                      action_high=space.high.flatten()[0].item())
     return make_prd_actor(
-        n_agents, obs_dim, n_actions, num_cells=tuple(cfg.model.actor_cells)
+        n_agents, obs_dim, n_actions, num_cells=tuple(cfg.model.actor_cells), **bounds
     ).to(cfg.device)
 
 
@@ -81,6 +96,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             qk_norm=cfg.model.prd_critic.qk_norm,
             center_queries=cfg.model.prd_critic.center_queries,
             normalizer=cfg.model.prd_critic.normalizer,
+            continuous_actions=has_continuous_actions(env),
         )
         loss = PRDLoss(
             actor,
@@ -98,6 +114,11 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             gamma=algo.gamma, lmbda=algo.gae_lambda, critic_lmbda=algo.critic_lambda
         )
         return loss
+    if has_continuous_actions(env):
+        raise ConfigError(
+            f"algorithm={algo.name} is discrete only: task.continuous_actions=true needs a PRD "
+            "or PPO family algorithm"
+        )
     critic_cls, loss_cls = {
         "coma": (COMACritic, COMALoss),
         "coma_indiv": (COMAIndivCritic, COMAIndivLoss),

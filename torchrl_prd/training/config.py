@@ -131,6 +131,7 @@ ADDED_SINCE = {
     "model.prd_critic.qk_norm": False,
     "model.prd_critic.center_queries": False,
     "model.prd_critic.normalizer": "softmax",
+    "task.continuous_actions": False,
     "optim.critic_minibatch_episodes": 0,
     "algorithm.keep_own_stream": False,
     "algorithm.relevance_threshold.per_agent": False,

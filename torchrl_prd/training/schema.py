@@ -32,6 +32,7 @@ class TaskConfig:
     n_agents: Optional[int]  # null: the scenario's own default
     max_steps: int  # the time limit (a truncation)
     kwargs: dict  # extra scenario arguments, free-form
+    continuous_actions: bool  # forces in [-1, 1]^2 instead of 5 discrete moves
 
 
 @dataclass
