@@ -207,11 +207,24 @@ def variance_command(run: Path, out: Path) -> list[str]:
             "--out", str(out)]
 
 
+def fig2_inputs(figure: str, scale: dict, out: Path, tasks: list[str] | None) -> list[Path]:
+    """The runs of ``fig2`` that ``figure`` reads (fig3, fig4 and relevance reuse them)."""
+    fig2 = out / "fig2"
+    if figure == "fig4":
+        return [fig2 / "paired_agents" / "shared_ac" / "seed0"]
+    if figure == "relevance":
+        return [fig2 / task / "prd_ac" for task in tasks or FIG2_TASKS]
+    if figure == "fig3" and scale["paired"] == 8:
+        return [fig2 / "paired_agents" / name for name in ("prd_ac", "shared_ac", "coma")]
+    return []
+
+
 def main() -> None:
     if sys.argv[1:2] == ["table"]:
         return write_table(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("figure", choices=FIGURES)
+    parser.add_argument("figure", choices=FIGURES, help="fig3, fig4 and relevance read the "
+                        "runs of fig2 (same --scale and --out): run fig2 first")
     parser.add_argument("--scale", choices=sorted(SCALES), default="cpu")
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--tasks", default=None, help=f"comma-separated subset of {FIG2_TASKS} "
@@ -231,11 +244,16 @@ def main() -> None:
     if args.seeds:
         scale["seeds"] = args.seeds
     out = args.out.resolve() / args.scale
+    missing = [path for path in fig2_inputs(args.figure, scale, out, tasks) if not path.exists()]
+    if missing and not args.dry_run:
+        parser.exit(2, f"reproduce.py: error: {args.figure} reads fig2's runs and {missing[0]} "
+                       f"is missing: run `reproduce.py fig2 --scale {args.scale}` first\n")
     for command in commands(args.figure, scale, out, tasks, args.algorithms):
         print("$", shlex.join(command), flush=True)
         if not args.dry_run:
             (out / "relevance").mkdir(parents=True, exist_ok=True)
-            subprocess.run(command, check=True)
+            if subprocess.run(command).returncode:  # its own error is printed above
+                parser.exit(1, f"reproduce.py: error: this command failed: {shlex.join(command)}\n")
 
 
 if __name__ == "__main__":

@@ -229,3 +229,13 @@ def test_other_loggers(train, tmp_path, monkeypatch, backend):
     train(tiny_config(f"logger={backend}", "eval.interval=0"))
     pattern = "events.out.tfevents.*" if backend == "tensorboard" else "offline-run-*"
     assert list((tmp_path / "logs").rglob(pattern)), sorted(tmp_path.rglob("*"))
+
+
+def test_reproduce_fig4_before_fig2_says_so_in_one_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT.parent / "reproduce.py"), "fig4", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    line, = proc.stderr.strip().splitlines()
+    assert "fig4 reads fig2's runs" in line and "run `reproduce.py fig2 --scale cpu` first" in line
