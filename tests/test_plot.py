@@ -186,3 +186,16 @@ def test_attention_of_a_tiny_run(tiny_runs, tmp_path):
     out = tmp_path / "heat.png"
     plot.main(["attention", str(run.path), "--out", str(out), "--num-envs", "2"])
     assert_png(out)
+
+
+def test_runs_at_the_scenarios_default_size_load_and_group(tmp_path):
+    """External tasks may leave task.n_agents null (the scenario's own size)."""
+    from torchrl_prd.analysis.runs import find_runs, group_runs
+
+    fake_run(tmp_path, task="vmas/navigation", n_agents=None, steps=[1], values=[0.5])
+    fake_run(tmp_path, task="vmas/navigation", n_agents=None, seed=1, steps=[1], values=[0.7])
+    fake_run(tmp_path, task="paired_agents", n_agents=4, steps=[1], values=[1.0])
+    runs = find_runs([tmp_path])
+    assert [r.n_agents for r in runs] == [4, None, None]
+    assert list(group_runs(runs)) == [("paired_agents", 4, "prd_ac"),
+                                      ("vmas/navigation", None, "prd_ac")]

@@ -44,6 +44,16 @@ class NoAttentionError(ValueError):
     """The run's algorithm has no attention critic (only PRD losses do)."""
 
 
+def _size(n_agents) -> int | None:
+    return None if n_agents is None else int(n_agents)
+
+
+def _order(key: tuple[str, int | None, str]) -> tuple[str, int, str]:
+    """A sort key for :attr:`Run.key` with the default size (None) first."""
+    task, n_agents, algorithm = key
+    return task, -1 if n_agents is None else n_agents, algorithm
+
+
 @dataclass(frozen=True)
 class Run:
     """One training run: its directory and the fields that group it.
@@ -54,13 +64,13 @@ class Run:
 
     path: Path
     task: str
-    n_agents: int
+    n_agents: int | None  # None: the scenario's own default size (external tasks)
     algorithm: str
     seed: int
     config: DictConfig
 
     @property
-    def key(self) -> tuple[str, int, str]:
+    def key(self) -> tuple[str, int | None, str]:
         return self.task, self.n_agents, self.algorithm
 
     @classmethod
@@ -72,7 +82,7 @@ class Run:
             raise FileNotFoundError(f"{path} is not a run directory: no {CONFIG_FILE} in it")
         cfg = upgrade_config(OmegaConf.load(path / CONFIG_FILE))
         return cls(
-            path, str(cfg.task.name), int(cfg.task.n_agents), str(cfg.algorithm.name),
+            path, str(cfg.task.name), _size(cfg.task.n_agents), str(cfg.algorithm.name),
             int(cfg.seed), cfg,
         )
 
@@ -117,7 +127,7 @@ def find_runs(paths: Iterable[str | Path]) -> list[Run]:
         for config in configs:
             run_dir = config.parent.parent.resolve()
             runs.setdefault(run_dir, Run.load(run_dir))  # a run reached twice counts once
-    return sorted(runs.values(), key=lambda r: (*r.key, r.seed, str(r.path)))
+    return sorted(runs.values(), key=lambda r: (*_order(r.key), r.seed, str(r.path)))
 
 
 def group_runs(runs: Iterable[Run]) -> dict[tuple[str, int, str], list[Run]]:
@@ -125,7 +135,7 @@ def group_runs(runs: Iterable[Run]) -> dict[tuple[str, int, str], list[Run]]:
     groups: dict[tuple[str, int, str], list[Run]] = defaultdict(list)
     for run in runs:
         groups[run.key].append(run)
-    return dict(sorted(groups.items()))
+    return dict(sorted(groups.items(), key=lambda item: _order(item[0])))
 
 
 def read_scalar(run: Run | str | Path, metric: str) -> tuple[np.ndarray, np.ndarray]:
