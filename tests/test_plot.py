@@ -181,7 +181,8 @@ def test_attention_of_a_tiny_run(tiny_runs, tmp_path):
     run = find_runs([tiny_runs])[0]
     weights, influence, threshold = attention_weights(run, num_envs=2)
     assert weights.shape == influence.shape == (4, 4)
-    np.testing.assert_allclose(weights.sum(0).numpy(), 1.0, rtol=1e-5)  # softmax over i
+    column_mass = weights.sum(0).numpy()  # 1 - w_0j: the default critic's null slot takes the rest
+    assert ((column_mass > 0) & (column_mass <= 1 + 1e-5)).all()
     assert influence.sum() == 4 and 0.0 <= threshold <= 0.01  # paired: one partner each
     out = tmp_path / "heat.png"
     plot.main(["attention", str(run.path), "--out", str(out), "--num-envs", "2"])

@@ -279,7 +279,7 @@ def attention_weights(
     -------
     weights : torch.Tensor
         ``[M, M]`` float, ``[i, j]`` = mean attention agent j's value puts on agent i (i acting,
-        j rewarded; each column sums to 1).
+        j rewarded; each column sums to 1, or to ``1 − w_0j`` with the critic's null slot).
     influence : torch.Tensor
         ``[M, M]`` bool ground-truth influence graph of the task, same layout.
     threshold : float

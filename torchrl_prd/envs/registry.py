@@ -123,7 +123,7 @@ def make_env(
     if is_external_task(task):
         if continuous_actions:
             raise TaskArgumentError(
-                f"{task}: continuous_actions=True is supported on the built-in tasks only"
+                f"{task}: continuous_actions=True is not supported on external tasks yet"
             )
         base = make_external_env(
             task, num_envs=num_envs, device=device, seed=seed, **task_kwargs
