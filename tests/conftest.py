@@ -2,6 +2,7 @@
 tiny training configs for the training tests."""
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -17,6 +18,22 @@ from torchrl.modules import MLP, ProbabilisticActor
 # installed copy of another one
 ROOT = Path(__file__).resolve().parents[1]
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+
+
+
+def load_example(name: str):
+    """``examples/<name>.py`` as a module: its functions, without running its main."""
+    spec = importlib.util.spec_from_file_location(f"{name}_example", ROOT / "examples" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def train():
+    """The training example's ``train(cfg)``."""
+    return load_example("prd_ac").train
+
 
 # a training run of a few seconds: 3 episodes of 5 steps per iteration, 2 agents, tiny networks
 TINY = [

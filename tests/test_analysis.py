@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
 from pathlib import Path
 from types import SimpleNamespace
@@ -10,6 +9,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 from conftest import (
+    load_example,
     make_actor,
     make_batch,
     naive_pairwise_gae,
@@ -282,11 +282,7 @@ def test_checkpoint_gradient_variance_loads_each_checkpoint(fake_run):
 
 
 def test_grad_variance_command_writes_csv_and_png(fake_run, tmp_path):
-    spec = importlib.util.spec_from_file_location(
-        "grad_variance_example", ROOT / "examples" / "grad_variance.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_example("grad_variance")
     out = tmp_path / "fig4"
     module.main([str(fake_run), "--episodes", "3", "--threshold", "0.01", "--out", str(out)])
     with open(out / "grad_variance.csv") as f:

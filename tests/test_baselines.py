@@ -1,12 +1,11 @@
 """MAPPO and IPPO: TorchRL's ClipPPOLoss with centralised / decentralised MultiAgentMLP critics."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import load_example, tiny_config
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.objectives import ClipPPOLoss
@@ -24,14 +23,6 @@ from torchrl_prd.training import (
 
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "prd_ac.py"
 THREE_AGENTS = ("+task=collision_v1", "task.n_agents=3")  # agents 0 and 2 beside agent 1
-
-
-@pytest.fixture(scope="module")
-def train():
-    spec = importlib.util.spec_from_file_location("prd_ac_example", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.train
 
 
 def ppo_loss(algorithm: str, *overrides: str) -> ClipPPOLoss:
@@ -136,10 +127,7 @@ def test_ppo_options_are_checked(override, message):
 
 @pytest.fixture(scope="module")
 def reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce", SCRIPT.parent / "reproduce.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("reproduce")
 
 
 def test_reproduce_baselines_trains_all_four_and_ends_in_a_table(reproduce, tmp_path):

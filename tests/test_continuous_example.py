@@ -1,8 +1,6 @@
 """The example with ``task.continuous_actions=true``: TanhNormal actor, continuous critic, errors."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,15 +10,6 @@ from torchrl.modules import TanhNormal
 from torchrl_prd.objectives.action_spaces import distribution_class_of
 from torchrl_prd.training import build, ConfigError
 
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "prd_ac.py"
-
-
-@pytest.fixture(scope="module")
-def train():
-    spec = importlib.util.spec_from_file_location("prd_ac_example", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.train
 
 
 @pytest.mark.parametrize("algorithm", ["prd_ac", "mappo"])

@@ -1,26 +1,17 @@
 """examples/evaluate.py end to end on a tiny run trained here: metrics, GIF, arrows, errors."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
-from test_examples import tiny_config
+from conftest import load_example, tiny_config
 
 from torchrl_prd.training import load_checkpoint, make_task_env, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_example(name: str):
-    script = ROOT / "examples" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"{name}_example", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")

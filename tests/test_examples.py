@@ -1,7 +1,6 @@
 """The training example: every algorithm from the command line, resume, seeding, bad configs."""
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import subprocess
@@ -33,14 +32,6 @@ def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=600
     )
-
-
-@pytest.fixture(scope="module")
-def train():
-    spec = importlib.util.spec_from_file_location("prd_ac_example", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.train
 
 
 def test_every_algorithm_trains_from_the_command_line(tmp_path):

@@ -1,8 +1,6 @@
 """Tasks from outside the package in the example: VMAS built-in scenarios, PettingZoo envs."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,16 +11,7 @@ from torchrl_prd.envs import external_task_names, known_influence_graph, make_en
 from torchrl_prd.training import ConfigError, load_checkpoint, restore, validate_config
 from torchrl_prd.training.cli import register_external_tasks
 
-SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "prd_ac.py"
 register_external_tasks()  # as the example does before Hydra composes
-
-
-@pytest.fixture(scope="module")
-def train():
-    spec = importlib.util.spec_from_file_location("prd_ac_example", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.train
 
 
 def train_and_restore(train, cfg, tmp_path) -> dict[str, float]:

@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_example
 import yaml
 
 from torchrl_prd.analysis import (
@@ -31,10 +31,7 @@ TINY = [
 
 
 def _load_plot_module():
-    spec = importlib.util.spec_from_file_location("plot_example", ROOT / "examples" / "plot.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("plot")
 
 
 plot = _load_plot_module()

@@ -1,7 +1,6 @@
 """Training checks at CPU scale (``-m slow``): PRD's mechanism engages with the defaults."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +26,6 @@ def final_mean(run: Path, metric: str, fraction: float = 0.1) -> float:
     """Mean of the last ``fraction`` of a logged metric's points (docs/results.md's "final")."""
     _, values = read_scalar(run, metric)
     return float(values[-max(1, int(len(values) * fraction)):].mean())
-
-
-@pytest.fixture(scope="module")
-def train():
-    spec = importlib.util.spec_from_file_location("prd_ac_example", ROOT / "examples" / "prd_ac.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.train
 
 
 def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, monkeypatch):
