@@ -91,7 +91,8 @@ def test_baselines_use_the_prd_actor():
 
 
 def test_agent_done_stops_the_per_agent_advantage_at_the_episode_end():
-    loss = ppo_loss("mappo", "algorithm.gae_lambda=1.0", "algorithm.gamma=1.0")
+    loss = ppo_loss("mappo", "algorithm.gae_lambda=1.0", "algorithm.gamma=1.0",
+                    "algorithm.team_reward=false")
     env = make_task_env(validate_config(tiny_config(*THREE_AGENTS)), num_envs=2, seed=0)
     data = with_agent_done(env.rollout(10, loss.actor_network, break_when_any_done=False))
     assert data["next", "agents", "done"].shape == data["next", "agents", "reward"].shape
@@ -157,3 +158,17 @@ def test_configs_saved_before_the_ppo_critic_still_validate():
     saved = OmegaConf.to_container(tiny_config())
     del saved["model"]["ppo_critic"]  # as runs of the PRD family were saved until now
     assert validate_config(OmegaConf.create(saved)).model.ppo_critic.num_cells == [128, 128]
+
+
+def test_team_reward_gives_every_agent_the_teams_sum_and_the_loss_reads_it():
+    from torchrl_prd.training import with_team_reward
+
+    loss = ppo_loss("mappo")  # team_reward: true by default
+    assert loss.tensor_keys.reward == ("agents", "team_reward")
+    env = make_task_env(validate_config(tiny_config(*THREE_AGENTS)), num_envs=2, seed=0)
+    data = with_team_reward(env.rollout(4, loss.actor_network, break_when_any_done=False))
+    reward = data["next", "agents", "reward"]
+    team = data["next", "agents", "team_reward"]
+    assert team.shape == reward.shape
+    torch.testing.assert_close(team, reward.sum(-2, keepdim=True).expand_as(reward))
+    assert ppo_loss("ippo", "algorithm.team_reward=false").tensor_keys.reward == ("agents", "reward")

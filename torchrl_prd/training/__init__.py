@@ -15,6 +15,7 @@ from torchrl_prd.training.builders import (
     make_threshold_schedule,
     start_batch,
     with_agent_done,
+    with_team_reward,
 )
 from torchrl_prd.training.checkpoint import (
     CheckpointError,
@@ -93,4 +94,5 @@ __all__ = [
     "upgrade_config",
     "validate_config",
     "with_agent_done",
+    "with_team_reward",
 ]

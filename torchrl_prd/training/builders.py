@@ -31,6 +31,7 @@ __all__ = [
     "frames_per_batch",
     "start_batch",
     "with_agent_done",
+    "with_team_reward",
 ]
 
 
@@ -170,7 +171,7 @@ def _make_ppo_loss(cfg: DictConfig, env: EnvBase, actor, common: dict) -> ClipPP
         **common,
     )
     loss.set_keys(
-        reward=("agents", "reward"),
+        reward=("agents", "team_reward" if algo.team_reward else "reward"),
         action=("agents", "action"),
         sample_log_prob=("agents", "action_log_prob"),
         value=("agents", "state_value"),
@@ -190,6 +191,21 @@ def with_agent_done(data: TensorDictBase) -> TensorDictBase:
         if ("next", "agents", name) not in data.keys(True):
             flag = data.get(("next", name)).unsqueeze(-2).expand(reward_shape)
             data.set(("next", "agents", name), flag.clone())
+    return data
+
+
+def uses_team_reward(cfg: DictConfig) -> bool:
+    """Whether the algorithm's loss reads ``("agents", "team_reward")`` (MAPPO / IPPO)."""
+    return cfg.algorithm.loss == "ppo" and cfg.algorithm.team_reward
+
+
+def with_team_reward(data: TensorDictBase) -> TensorDictBase:
+    """:func:`with_agent_done`, plus ``("next", "agents", "team_reward")`` ``[*B, M, 1]``: the
+    sum of every agent's reward, given to each agent (the cooperative objective)."""
+    data = with_agent_done(data)
+    reward = data.get(("next", "agents", "reward"))
+    team = reward.sum(-2, keepdim=True).expand_as(reward)
+    data.set(("next", "agents", "team_reward"), team.clone())
     return data
 
 
@@ -241,7 +257,7 @@ def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):
         frames_per_batch=frames_per_batch(cfg),
         total_frames=frames_per_batch(cfg) * iterations,
         device=cfg.device,
-        postproc=with_agent_done,
+        postproc=with_team_reward if uses_team_reward(cfg) else with_agent_done,
         auto_register_policy_transforms=False,  # the policy is stateless
     )
 

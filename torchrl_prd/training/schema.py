@@ -113,6 +113,7 @@ class PPOAlgorithmConfig(AlgorithmConfig):
     gae_lambda: float  # λ of GAE; its λ-returns are the critic's targets (= critic_lambda)
     clip_epsilon: float
     minibatches: int  # random minibatches of frames per epoch
+    team_reward: bool  # every agent learns from the team's summed reward (cooperative MAPPO)
 
 
 @dataclass
