@@ -70,8 +70,11 @@ def make_actor(cfg: DictConfig, env: EnvBase):
     bounds = {}
     if has_continuous_actions(env):
         space = env.full_action_spec["agents", "action"].space
-        bounds = dict(continuous_actions=True, action_low=space.low.flatten()[0].item(),
-                      action_high=space.high.flatten()[0].item())
+        low, high = space.low.flatten()[0].item(), space.high.flatten()[0].item()
+        if not ((space.low == low).all() and (space.high == high).all()):
+            raise ConfigError(f"{cfg.task.name}: the actor needs one action range for every "
+                              "agent and dimension")
+        bounds = dict(continuous_actions=True, action_low=low, action_high=high)
     return make_prd_actor(
         n_agents, obs_dim, n_actions, num_cells=tuple(cfg.model.actor_cells), **bounds
     ).to(cfg.device)
