@@ -50,6 +50,7 @@ optim:                    # the optimisers and the per-batch update (make_optimi
   critic_lr: 1.0e-2
   max_grad_norm: 0.5
   critic_minibatch_episodes: 2  # critic-only steps on minibatches of N episodes (0: none); paper: 1 step/episode
+  precision: fp32         # fp32 | bf16: matrix products in bf16 under autocast (fp32 weights, losses, GAE)
 
 eval:
   interval: 20            # deterministic evaluation every N iterations (0: never)

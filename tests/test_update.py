@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.objectives import SoftUpdate
 
-from torchrl_prd import PRDCritic, PRDLoss
+from torchrl_prd import COMACritic, COMALoss, PRDCritic, PRDLoss
 from torchrl_prd.analysis import attention_recovery
 from torchrl_prd.envs import influence_graph, make_env
 from torchrl_prd.training import fit_critic, make_optimizers, update
@@ -44,6 +44,35 @@ def test_critic_steps_touch_only_the_critic():
     steps = {int(s["step"]) for s in critic_optim.state.values()}
     assert steps == {4}  # one optimiser step per minibatch
     assert not actor_optim.state
+
+
+@pytest.mark.parametrize("loss_name", ["prd", "coma"])
+def test_critic_loss_is_the_forward_critic_term_without_running_the_actor(loss_name):
+    """critic_loss on with_policy_inputs' data gives forward's loss_critic; the actor does not
+    run per step, so a step reaches only the critic's parameters."""
+    torch.manual_seed(0)
+    if loss_name == "prd":
+        loss = prd_loss()
+    else:
+        loss = COMALoss(make_actor(PerAgentLogits(M, A)), COMACritic(M, OBS, A, num_cells=[16]))
+        loss.make_value_estimator(gamma=0.9, lmbda=0.8)
+        SoftUpdate(loss, tau=0.1)
+    data = make_batch((4, 6), n_agents=M, obs_dim=OBS, n_actions=A)
+    full = loss(data)
+    prepared = loss.with_policy_inputs(data)
+    assert ("agents", "probs") not in data.keys(True)  # a copy: the caller's data is untouched
+    calls = []
+    handle = loss.actor_network.register_forward_hook(lambda *args: calls.append(1))
+    critic_only = loss.critic_loss(prepared)
+    handle.remove()
+    assert not calls
+    torch.testing.assert_close(critic_only["loss_critic"], full["loss_critic"])
+    torch.testing.assert_close(critic_only["explained_variance"], full["explained_variance"])
+    critic_only["loss_critic"].backward()
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+    assert any(p.grad is not None for p in loss.critic_network_params.values(True, True))
+    with pytest.raises(KeyError, match="with_policy_inputs"):
+        loss.critic_loss(data)
 
 
 class RecordingLoss(nn.Module):

@@ -6,7 +6,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
-__all__ = ["OwnFirstObservations", "make_prd_actor"]
+__all__ = ["Float32", "OwnFirstObservations", "make_prd_actor"]
 
 
 class OwnFirstObservations(nn.Module):
@@ -30,6 +30,14 @@ class OwnFirstObservations(nn.Module):
                 f"n_agents={self.n_agents}"
             )
         return observation[..., self.order, :].flatten(-2)
+
+
+class Float32(nn.Module):
+    """Casts to fp32: under bf16 autocast the distribution's parameters (and so log-probs and
+    entropies) stay fp32. A no-op on fp32 inputs."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.float()
 
 
 def make_prd_actor(
@@ -65,6 +73,7 @@ def make_prd_actor(
             num_cells=list(num_cells),
             activation_class=activation_class,
         ),
+        Float32(),
     )
     observation = [(group, "observation")]
     if continuous_actions:

@@ -436,6 +436,36 @@ class CreditAssignmentLoss(LossModule):
         ``explained_variance`` and those of :meth:`_diagnostic_keys`.
         """
 
+    @torch.no_grad()
+    def with_policy_inputs(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A shallow copy of ``tensordict``, validated, with the current policy's input to the
+        critic written under ``probs`` (root and ``"next"``), for :meth:`critic_loss`.
+
+        Several critic-only steps on parts of one batch (the actor fixed) then share one
+        actor pass instead of running it on every part.
+        """
+        tensordict = tensordict.clone(False)
+        self._check_inputs(tensordict)
+        self._write_probs(tensordict)
+        return tensordict
+
+    def critic_loss(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``loss_critic`` (reduced as in :meth:`forward`) and ``explained_variance``, from the
+        critic alone, on data from :meth:`with_policy_inputs` (or a part of it).
+
+        The critic's targets are recomputed with its current parameters (unless ``tensordict``
+        carries them); the actor does not run, so only the critic's parameters get gradients.
+        """
+        probs = get_checked(
+            tensordict, self.tensor_keys.probs,
+            what="the policy's input to the critic (prepare the data with with_policy_inputs)",
+        )
+        tensordict = tensordict.clone(False)
+        action = self._taken_action(tensordict, probs)
+        _, loss_critic, diagnostics = self._advantage_and_critic_loss(tensordict, action)
+        terms = {"loss_critic": loss_critic, "explained_variance": diagnostics["explained_variance"]}
+        return self._reduced(terms, tensordict)
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = tensordict.clone(False)  # never write into the caller's data

@@ -17,6 +17,7 @@ from torchrl_prd.envs import make_env
 from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
 from torchrl_prd.objectives import COMAIndivLoss, COMALoss, LinearSchedule, PRDLoss
 from torchrl_prd.training.config import ConfigError
+from torchrl_prd.training.precision import AutocastPolicy
 
 __all__ = [
     "env_dims",
@@ -267,6 +268,8 @@ def make_collector(cfg: DictConfig, policy, *, iterations: int, seed: int):
     def create_env():
         return make_task_env(cfg, num_envs=cfg.collector.num_envs, seed=seed)
 
+    if cfg.optim.precision != "fp32":  # the policy's forward at the update's precision
+        policy = AutocastPolicy(policy, cfg.optim.precision, cfg.device)
     if cfg.collector.num_workers > 1:
         # workers seed their own envs; exact resumption holds for the in-process collector
         return MultiSyncCollector(

@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_prd.envs import check_task, TASKS
 from torchrl_prd.objectives import PRD_MODES
+from torchrl_prd.training.precision import PRECISIONS
 from torchrl_prd.training.schema import OPTIONAL, option_types, PRD_ONLY_KEYS
 
 __all__ = [
@@ -133,6 +134,7 @@ ADDED_SINCE = {
     "model.prd_critic.normalizer": "softmax",
     "task.continuous_actions": False,
     "optim.critic_minibatch_episodes": 0,
+    "optim.precision": "fp32",
     "algorithm.keep_own_stream": False,
     "algorithm.relevance_threshold.per_agent": False,
 }
@@ -283,6 +285,10 @@ def validate_config(cfg: DictConfig) -> DictConfig:
         )
     for path in ("algorithm.critic_lambda", "algorithm.gamma"):
         _in_unit_interval(cfg, path)
+    if cfg.optim.precision not in PRECISIONS:
+        raise ConfigError(
+            f"optim.precision={cfg.optim.precision!r} must be one of {list(PRECISIONS)}"
+        )
     if cfg.task.n_agents is not None:
         _positive_int(cfg, "task.n_agents")
     for path in ("task.max_steps", "collector.num_envs",

@@ -97,6 +97,7 @@ class TrainingRun:
             minibatches=cfg.algorithm.get("minibatches", 1),  # PPO's option (MAPPO, IPPO)
             critic_minibatches=critic_minibatches(cfg),
             target_updater=self.target_updater, threshold=self.threshold,
+            precision=cfg.optim.precision,
         )
 
     def state_dict(self) -> dict[str, Any]:

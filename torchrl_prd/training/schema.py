@@ -122,6 +122,7 @@ class OptimConfig:
     critic_lr: float
     max_grad_norm: float
     critic_minibatch_episodes: int  # episodes per critic-only step; 0: none
+    precision: str  # fp32 | bf16 (autocast on the networks' forward passes)
 
 
 @dataclass

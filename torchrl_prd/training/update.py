@@ -3,13 +3,16 @@
 The paper updates actor and critic once per episode. Collecting many episodes per batch keeps
 the actor's step per batch (its gradient averages the batch's episodes) but would starve the
 critic, which must move its attention off uniform before PRD's relevant sets mean anything;
-:func:`fit_critic` gives it minibatch steps of its own.
+:func:`fit_critic` gives it minibatch steps of its own. ``precision`` runs the networks'
+forward passes in fp32 or under bf16 autocast (:mod:`~torchrl_prd.training.precision`).
 """
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
+
+from torchrl_prd.training.precision import autocast
 
 __all__ = [
     "NonFiniteLossError",
@@ -36,7 +39,9 @@ def make_optimizers(loss: LossModule, actor_lr: float, critic_lr: float):
     return actor, critic
 
 
-def fixed_advantage(loss: LossModule, data: TensorDictBase) -> TensorDictBase:
+def fixed_advantage(
+    loss: LossModule, data: TensorDictBase, precision: str = "fp32"
+) -> TensorDictBase:
     """A shallow copy of ``data`` with the advantages (and critic targets) of the current
     critic, which the loss then reuses: fixed across epochs and minibatches, as in PPO.
 
@@ -44,9 +49,10 @@ def fixed_advantage(loss: LossModule, data: TensorDictBase) -> TensorDictBase:
     estimator on the detached critic, as their ``forward`` does when none is given.
     """
     if hasattr(loss, "compute_advantage"):
-        return loss.compute_advantage(data)
+        with autocast(precision, _device(data)):
+            return loss.compute_advantage(data)
     data = data.clone(False)
-    with torch.no_grad():
+    with torch.no_grad(), autocast(precision, _device(data)):
         loss.value_estimator(
             data,
             params=loss.critic_network_params.detach(),
@@ -64,6 +70,7 @@ def optimise(
     max_grad_norm: float,
     epochs: int = 1,
     minibatches: int = 1,
+    precision: str = "fp32",
 ) -> TensorDictBase:
     """``epochs`` passes over ``data``, each one step per minibatch; returns the first step's
     loss terms.
@@ -77,7 +84,7 @@ def optimise(
     if minibatches < 1:
         raise ValueError(f"minibatches must be >= 1, got {minibatches}")
     if epochs > 1 or minibatches > 1:
-        data = fixed_advantage(loss, data)
+        data = fixed_advantage(loss, data, precision)
     first = None
     for _ in range(epochs):
         if minibatches == 1:
@@ -87,7 +94,8 @@ def optimise(
             order = torch.randperm(frames.shape[0], device=frames.device)
             batches = tuple(frames[index] for index in order.tensor_split(minibatches))
         for batch in batches:
-            terms = loss(batch)
+            with autocast(precision, _device(batch)):
+                terms = loss(batch)
             _check_finite(terms)
             actor_optim.zero_grad(set_to_none=True)
             critic_optim.zero_grad(set_to_none=True)
@@ -96,6 +104,13 @@ def optimise(
                 _clipped_step(optim, max_grad_norm)
             first = terms.detach() if first is None else first
     return first
+
+
+def _device(data: TensorDictBase) -> torch.device:
+    """Where ``data``'s tensors live (a tensordict without a device: its first leaf's)."""
+    if data.device is not None:
+        return data.device
+    return next(iter(data.values(True, True))).device
 
 
 def _check_finite(terms: TensorDictBase) -> None:
@@ -118,6 +133,7 @@ def fit_critic(
     minibatches: int,
     max_grad_norm: float,
     target_updater=None,
+    precision: str = "fp32",
 ) -> TensorDictBase | None:
     """``minibatches`` critic-only steps on disjoint random subsets of ``data``'s environments.
 
@@ -126,7 +142,10 @@ def fit_critic(
     with the current critic (the loss does so whenever ``data`` carries no precomputed
     targets). Only ``loss_critic`` is back-propagated and only the critic's optimiser steps:
     the actor is untouched; a target network (``target_updater``) follows after every step.
-    Returns the last step's loss terms (``None`` for 0 minibatches).
+    The actor being fixed, a loss with ``with_policy_inputs`` / ``critic_loss`` (this package's)
+    runs it once on the whole batch and then only the critic per step; any other loss (e.g.
+    TorchRL's PPO) runs its ``forward``. Returns the last step's loss terms (``None`` for 0
+    minibatches).
     """
     if minibatches < 0:
         raise ValueError(f"minibatches must be >= 0, got {minibatches}")
@@ -138,8 +157,15 @@ def fit_critic(
             f"critic minibatches ({minibatches}) must not exceed the batch's "
             f"{n_envs} environments (its first dimension)"
         )
+    critic_loss = getattr(loss, "critic_loss", None)
+    if critic_loss is None:
+        critic_loss = loss
+    else:
+        with autocast(precision, _device(data)):
+            data = loss.with_policy_inputs(data)
     for index in torch.randperm(n_envs, device=data.device).tensor_split(minibatches):
-        terms = loss(data[index])
+        with autocast(precision, _device(data)):
+            terms = critic_loss(data[index])
         _check_finite(terms)
         critic_optim.zero_grad(set_to_none=True)
         terms["loss_critic"].backward()
@@ -161,6 +187,7 @@ def update(
     critic_minibatches: int = 0,
     target_updater=None,
     threshold=None,
+    precision: str = "fp32",
 ) -> TensorDictBase:
     """The training update for one collected batch: :func:`optimise`, :func:`fit_critic`, then
     the followers.
@@ -169,17 +196,18 @@ def update(
     minibatches, ``critic_loss_last`` and ``critic_explained_variance_last`` add the last
     critic-only step's fit. A target network (COMA's, or PRD's with a target critic) moves
     after every critic step and the ε schedule advances by the number of episodes that ended
-    in ``data`` (the paper schedules ε over episodes).
+    in ``data`` (the paper schedules ε over episodes). ``precision`` (``"fp32"`` or ``"bf16"``)
+    is the networks' arithmetic in every step.
     """
     terms = optimise(
         loss, data, actor_optim, critic_optim, max_grad_norm=max_grad_norm, epochs=epochs,
-        minibatches=minibatches,
+        minibatches=minibatches, precision=precision,
     )
     if target_updater is not None:
         target_updater.step()
     critic_terms = fit_critic(
         loss, data, critic_optim, minibatches=critic_minibatches, max_grad_norm=max_grad_norm,
-        target_updater=target_updater,
+        target_updater=target_updater, precision=precision,
     )
     if critic_terms is not None:
         terms.set("critic_loss_last", critic_terms["loss_critic"])
