@@ -89,7 +89,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
         metrics = episode_metrics(data, info_keys, prefix="train")
         metrics.update({f"train/{k}": v.mean().item() for k, v in terms.items()})
         if isinstance(run.loss, PRDLoss) and influence is not None:
-            metrics.update(relevance_metrics(run.loss, data, influence))
+            metrics.update(
+                relevance_metrics(run.loss, data, influence, precision=cfg.optim.precision)
+            )
         metrics.update(
             {
                 "train/env_steps_per_s": data.numel() / elapsed,

@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_prd.objectives import PRDLoss
+from torchrl_prd.training.precision import autocast
 
 __all__ = [
     "attention_recovery",
@@ -129,15 +130,17 @@ def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> 
 
 
 def relevance_metrics(
-    loss: PRDLoss, data: TensorDictBase, influence: torch.Tensor
+    loss: PRDLoss, data: TensorDictBase, influence: torch.Tensor, *, precision: str = "fp32"
 ) -> dict[str, float]:
     """The learned relevant sets ``w_ij > ε`` and the attention behind them, against the task.
 
     Set size (mean |R_i|) and precision/recall at the loss's ε, plus the threshold-free
     attention mass on true influencers, top-1 accuracy and the agent mass of uninfluenced
-    streams (:func:`~torchrl_prd.analysis.attention_recovery`).
+    streams (:func:`~torchrl_prd.analysis.attention_recovery`). The critic runs at the
+    training's ``precision`` (its weights come out fp32 either way).
     """
-    weight = loss.attention_weight(data)
+    with autocast(precision, data.device):
+        weight = loss.attention_weight(data)
     relevant = weight > loss.relevance_threshold
     precision, recall = relevant_set_precision_recall(relevant, influence)
     metrics = {
