@@ -219,7 +219,9 @@ class TimedRun:
         updated = time.perf_counter()
         episode_metrics(self.data, self.info_keys, prefix="train")
         if isinstance(run.loss, PRDLoss):
-            relevance_metrics(run.loss, self.data, self.influence)
+            relevance_metrics(
+                run.loss, self.data, self.influence, precision=run.cfg.optim.precision
+            )
         done = time.perf_counter()
         self.times["collect"].append(collected - start)
         self.times["update"].append(updated - collected)
@@ -287,7 +289,7 @@ def profile_update(run: TrainingRun, data, influence) -> None:
     )
     if isinstance(loss, PRDLoss):
         _, parts["relevance metrics (critic, no grad)"] = timed(
-            lambda: relevance_metrics(loss, data, influence)
+            lambda: relevance_metrics(loss, data, influence, precision=precision)
         )
     print(f"  profile of one update on {data.numel()} frames at {precision}:")
     for name, seconds in parts.items():
