@@ -226,22 +226,39 @@ class PRDCriticNet(nn.Module):
         state_value = self.value_state(embedding)
         u_act = self.attention_values(state_value, action)  # [*B, M, d]
         u_pol = self.attention_values(state_value, probs.to(embedding.dtype))
+        if isinstance(self.head, nn.Linear):
+            return self._linear_head_values(u_act, u_pol, weight, null_weight), weight
         column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
         if null_weight is not None:  # + w_0j u_0: no action of anyone's in it
             column = column + null_weight.transpose(-1, -2) * self.null_value
         # g's first layer is linear, so apply it before expanding to pairs:
         # W h_ij + b = (W column_j + b) + w_ij · W (u_i^pol − u_i^act)
-        first = self.head if isinstance(self.head, nn.Linear) else self.head[0]
+        first, activation, last = self.head
         per_column = first(column)  # [*B, M(j), H]
         per_agent = (u_pol - u_act) @ first.weight.T  # [*B, M(i), H]
-        if first is self.head:  # linear output: H = 1, the pair expansion is the value
-            value = torch.addcmul(
-                per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2)
-            )
-        else:
-            _, activation, last = self.head
-            value = self._pair_values(per_column, per_agent, weight, activation, last)
+        value = self._pair_values(per_column, per_agent, weight, activation, last)
         return value, weight
+
+    def _linear_head_values(self, u_act, u_pol, weight, null_weight) -> torch.Tensor:
+        """``V_ij`` ``[*B, M, M, 1]`` for the linear head ``g(h) = W_h h + b``.
+
+        g is linear, so it is applied to every value before attention mixes them:
+
+            V_ij = Σ_k w_kj s_k + w_0j s_0 + b  +  w_ij (σ_i − s_i),
+            s_k = W_h u_k^act,   σ_i = W_h u_i^pol,   s_0 = W_h u_0
+
+        a ``[*B, M, M] @ [*B, M]`` product: no d-wide attention output (``Σ_k w_kj u_k^act``,
+        ``[*B, M, d]``) is built, in forward or backward.
+        """
+        head = self.head.weight.squeeze(0)  # W_h [d]
+        own = u_act @ head  # s_k [*B, M]
+        swap = u_pol @ head - own  # σ_i − s_i: agent i's action replaced by its policy
+        column = (own.unsqueeze(-2) @ weight).squeeze(-2)  # Σ_k s_k w_kj [*B, M(j)]
+        if null_weight is not None:  # + w_0j s_0: no action of anyone's in it
+            column = column + null_weight.squeeze(-2) * (self.null_value @ head)
+        column = column + self.head.bias
+        value = torch.addcmul(column.unsqueeze(-2), weight, swap.unsqueeze(-1))  # [*B, M(i), M(j)]
+        return value.unsqueeze(-1)
 
 
 NORMALIZERS = ("softmax", "entmax15", "sparsemax")
