@@ -160,15 +160,22 @@ class PRDCriticNet(nn.Module):
 
     def _attention(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Agents' weights ``[*B, M(k), M(j)]`` and the null slot's ``[*B, 1, M(j)]`` (or None)."""
-        scale = 1.0 / math.sqrt(self.embed_dim)
-        query = self.query_norm(self.query(embedding)) * scale
-        if self.center_queries:  # drop κ_k · mean_j q_j: a preference every column shares
-            query = query - query.mean(-2, keepdim=True)
+        query = self.query_norm(self.query(embedding))
         scores = self.key_norm(self.key(embedding)) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
+        if self.null_key is not None:  # one more row: κ_0 · q_j
+            scores = torch.cat([scores, (query @ self.null_key).unsqueeze(-2)], -2)
+        # the 1/sqrt(d) scale, the centring and b_0 act on the [*B, M(+1), M] scores, not on
+        # d-wide queries, in one pass: κ_k · (q_j − mean_j' q_j') = s_kj − mean_j' s_kj'
+        scale = 1.0 / math.sqrt(self.embed_dim)
+        offset = scores.new_zeros(scores.shape[-2], 1)  # per row k
+        if self.null_key is not None:  # b_0 on the null row
+            offset = torch.cat([offset[:-1], self.null_logit.reshape(1, 1)])
+        if self.center_queries:  # drop κ_k · mean_j q_j: a preference every column shares
+            offset = offset - scale * scores.mean(-1, keepdim=True)
+        scores = torch.add(offset, scores, alpha=scale)
+        weight = self._normalize(scores, dim=-2)
         if self.null_key is None:
-            return self._normalize(scores, dim=-2), None
-        null_scores = (query @ self.null_key).unsqueeze(-2) + self.null_logit  # [*B, 1, M(j)]
-        weight = self._normalize(torch.cat([scores, null_scores], -2), dim=-2)
+            return weight, None
         return weight[..., :-1, :], weight[..., -1:, :]
 
     def attention_values(self, state_value: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
