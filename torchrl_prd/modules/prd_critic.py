@@ -56,6 +56,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from torchrl_prd.modules.entmax import entmax15, sparsemax
 from torchrl_prd.objectives.action_spaces import CategoricalActions, ContinuousActions
 
 __all__ = ["PRDCritic", "PRDCriticNet"]
@@ -87,8 +88,8 @@ class PRDCriticNet(nn.Module):
         center_queries (bool): subtract the mean query over agents before the dot product.
             Defaults to ``True``.
         normalizer (str): how a column's scores become weights: the sparse ``"entmax15"``
-            (default) or ``"sparsemax"`` (``entmax`` package), which give exact zeros, or
-            ``"softmax"`` (the paper).
+            (default) or ``"sparsemax"`` (:mod:`torchrl_prd.modules.entmax`), which give exact
+            zeros, or ``"softmax"`` (the paper).
     """
 
     def __init__(
@@ -272,16 +273,14 @@ NORMALIZERS = ("softmax", "entmax15", "sparsemax")
 
 
 def _normalizer(name: str):
-    """The column normaliser called ``name``: ``f(scores, dim) -> weights`` summing to 1."""
-    if name == "softmax":
-        return torch.softmax
+    """The column normaliser called ``name``: ``f(scores, dim) -> weights`` summing to 1.
+
+    The sparse ones are :mod:`torchrl_prd.modules.entmax`'s sort-free versions, equal to the
+    ``entmax`` package's to float rounding and several times faster on CPU.
+    """
     if name not in NORMALIZERS:
         raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {name!r}")
-    try:
-        import entmax
-    except ImportError as error:
-        raise ImportError(f"normalizer={name!r} needs the entmax package: pip install entmax") from error
-    return getattr(entmax, name)
+    return {"softmax": torch.softmax, "entmax15": entmax15, "sparsemax": sparsemax}[name]
 
 
 def _pair_head(per_column, per_agent, weight, activation, last_weight, last_bias):
