@@ -280,3 +280,37 @@ def test_defaults_are_the_measured_critic_entmax_with_a_null_slot():
     _, null = net._attention(net.state_embed(td["agents", "observation"]))
     torch.testing.assert_close(td["agents", "attention_weight"].sum(-2) + null[..., 0, :],
                                torch.ones(6, M))
+
+
+@pytest.mark.parametrize("normalizer", ["entmax15", "softmax"])
+@pytest.mark.parametrize("hidden_dim", [None, 16])
+def test_bfloat16_autocast_gives_float32_outputs_with_the_paper_properties(hidden_dim, normalizer):
+    """Under autocast the layers run in bfloat16, but W is normalised in float32 and V comes
+    back in float32 (GAE and the Huber loss must not run in bfloat16); V_ij still ignores a_i."""
+    torch.manual_seed(7)
+    critic = null_critic(normalizer, hidden_dim=hidden_dim)
+    td = critic_input((3, 5))
+    reference = critic(td.clone())["agents", "pairwise_value"]
+    with torch.autocast("cpu", torch.bfloat16):
+        out = critic(td.clone())
+        net = critic.module
+        _, null = net._attention(net.state_embed(td["agents", "observation"]))
+        perturbed = []
+        for i in range(M):
+            moved = td.clone()
+            moved["agents", "action"][..., i] = (td["agents", "action"][..., i] + 1) % A
+            perturbed.append(critic(moved)["agents", "pairwise_value"])
+    value, weight = out["agents", "pairwise_value"], out["agents", "attention_weight"]
+    assert value.dtype == weight.dtype == null.dtype == torch.float32
+    torch.testing.assert_close(weight.sum(-2) + null[..., 0, :], torch.ones(3, 5, M), atol=1e-5,
+                               rtol=0)
+    # bfloat16 keeps ~3 significant digits per layer
+    assert (value - reference).abs().max() < 2e-2 * reference.abs().max()
+    for i, moved in enumerate(perturbed):
+        torch.testing.assert_close(moved[..., i, :, :], value[..., i, :, :], atol=1e-6, rtol=0)
+        others = [k for k in range(M) if k != i]
+        assert (moved[..., others, :, :] - value[..., others, :, :]).abs().max() > 1e-4
+    value.square().sum().backward()
+    for name, parameter in critic.named_parameters():
+        assert parameter.dtype == parameter.grad.dtype == torch.float32, name
+        assert parameter.grad.abs().sum() > 0, name

@@ -43,6 +43,12 @@ someone's relevant set. The null slot is a key ``κ_0``, a value ``u_0`` and a l
 ``1 − w_0j`` (the share of stream j that no agent's state explains). ``u_0`` carries no action,
 so ``V_ij`` stays independent of ``a_i`` and the cost stays O(M²·d).
 
+Mixed precision. Under ``torch.autocast`` (e.g. ``bfloat16``) the embeddings, keys, queries
+and values run in the autocast dtype, while the scores (the null slot's included) are
+normalised in float32 and everything after attention, where ``u_i^act`` must cancel from row
+i, runs in float32: ``pairwise_value`` and ``attention_weight`` are float32, the cancellation
+holds to float32 rounding, and the parameters stay float32.
+
 The defaults (1.5-entmax with the null slot, layer-normalised keys and queries, centred
 queries) are the measured winners of ``docs/results.md``; ``normalizer="softmax",
 null_attention=False, qk_norm=False, center_queries=False`` is the paper's critic.
@@ -160,11 +166,13 @@ class PRDCriticNet(nn.Module):
         return self._attention(embedding)[0]
 
     def _attention(self, embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Agents' weights ``[*B, M(k), M(j)]`` and the null slot's ``[*B, 1, M(j)]`` (or None)."""
+        """Agents' weights ``[*B, M(k), M(j)]`` and the null slot's ``[*B, 1, M(j)]`` (or None),
+        float32 whatever the embedding's dtype."""
         query = self.query_norm(self.query(embedding))
         scores = self.key_norm(self.key(embedding)) @ query.transpose(-1, -2)  # [*B, M(k), M(j)]
         if self.null_key is not None:  # one more row: κ_0 · q_j
             scores = torch.cat([scores, (query @ self.null_key).unsqueeze(-2)], -2)
+        scores = scores.float()  # normalised in float32, also from bfloat16 under autocast
         # the 1/sqrt(d) scale, the centring and b_0 act on the [*B, M(+1), M] scores, not on
         # d-wide queries, in one pass: κ_k · (q_j − mean_j' q_j') = s_kj − mean_j' s_kj'
         scale = 1.0 / math.sqrt(self.embed_dim)
@@ -236,15 +244,19 @@ class PRDCriticNet(nn.Module):
         u_pol = self.attention_values(state_value, probs.to(embedding.dtype))
         if isinstance(self.head, nn.Linear):
             return self._linear_head_values(u_act, u_pol, weight, null_weight), weight
-        column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
-        if null_weight is not None:  # + w_0j u_0: no action of anyone's in it
-            column = column + null_weight.transpose(-1, -2) * self.null_value
-        # g's first layer is linear, so apply it before expanding to pairs:
-        # W h_ij + b = (W column_j + b) + w_ij · W (u_i^pol − u_i^act)
-        first, activation, last = self.head
-        per_column = first(column)  # [*B, M(j), H]
-        per_agent = (u_pol - u_act) @ first.weight.T  # [*B, M(i), H]
-        value = self._pair_values(per_column, per_agent, weight, activation, last)
+        # under autocast u is bfloat16; the rest runs in float32, where the a_i terms of
+        # column_j and of the correction cancel to float32 rounding
+        u_act, u_pol = u_act.float(), u_pol.float()
+        with _no_autocast(u_act):
+            column = weight.transpose(-1, -2) @ u_act  # [*B, M(j), d]: Σ_k w_kj u_k^act
+            if null_weight is not None:  # + w_0j u_0: no action of anyone's in it
+                column = column + null_weight.transpose(-1, -2) * self.null_value
+            # g's first layer is linear, so apply it before expanding to pairs:
+            # W h_ij + b = (W column_j + b) + w_ij · W (u_i^pol − u_i^act)
+            first, activation, last = self.head
+            per_column = first(column)  # [*B, M(j), H]
+            per_agent = (u_pol - u_act) @ first.weight.T  # [*B, M(i), H]
+            value = self._pair_values(per_column, per_agent, weight, activation, last)
         return value, weight
 
     def _linear_head_values(self, u_act, u_pol, weight, null_weight) -> torch.Tensor:
@@ -256,20 +268,27 @@ class PRDCriticNet(nn.Module):
             s_k = W_h u_k^act,   σ_i = W_h u_i^pol,   s_0 = W_h u_0
 
         a ``[*B, M, M] @ [*B, M]`` product: no d-wide attention output (``Σ_k w_kj u_k^act``,
-        ``[*B, M, d]``) is built, in forward or backward.
+        ``[*B, M, d]``) is built, in forward or backward. The projections follow autocast; the
+        rest runs in float32, so that ``s_i`` cancels from ``V_ij`` to float32 rounding.
         """
         head = self.head.weight.squeeze(0)  # W_h [d]
-        own = u_act @ head  # s_k [*B, M]
-        swap = u_pol @ head - own  # σ_i − s_i: agent i's action replaced by its policy
-        column = (own.unsqueeze(-2) @ weight).squeeze(-2)  # Σ_k s_k w_kj [*B, M(j)]
-        if null_weight is not None:  # + w_0j s_0: no action of anyone's in it
-            column = column + null_weight.squeeze(-2) * (self.null_value @ head)
-        column = column + self.head.bias
-        value = torch.addcmul(column.unsqueeze(-2), weight, swap.unsqueeze(-1))  # [*B, M(i), M(j)]
+        own = (u_act @ head).float()  # s_k [*B, M]
+        swap = (u_pol @ head).float() - own  # σ_i − s_i: agent i's action replaced by π_i
+        with _no_autocast(own):
+            column = (own.unsqueeze(-2) @ weight).squeeze(-2)  # Σ_k s_k w_kj [*B, M(j)]
+            if null_weight is not None:  # + w_0j s_0: no action of anyone's in it
+                column = column + null_weight.squeeze(-2) * (self.null_value @ head)
+            column = column + self.head.bias
+            value = torch.addcmul(column.unsqueeze(-2), weight, swap.unsqueeze(-1))  # [*B, M, M]
         return value.unsqueeze(-1)
 
 
 NORMALIZERS = ("softmax", "entmax15", "sparsemax")
+
+
+def _no_autocast(tensor: torch.Tensor):
+    """Autocast off on ``tensor``'s device: float32 inputs give float32 results inside."""
+    return torch.autocast(tensor.device.type, enabled=False)
 
 
 def _normalizer(name: str):
