@@ -5,10 +5,15 @@ The research critic builds one attention output per acting agent i, i.e. a
 computes the same ``V_ij`` in O(M²·d). Both run here with the same weights (checked to agree)
 on one episode (T = 50). Each measurement runs in a fresh subprocess so that its peak resident
 memory (``VmHWM`` after a warm-up call and a peak reset, minus the memory before the call) is its own.
+Every size runs in float32 and under ``torch.autocast("cpu", torch.bfloat16)`` (``prec`` bf16),
+as training does with mixed precision; ``max |ΔV|`` is always against the naive critic in float32.
 
-    python benchmarks/critic_scaling.py              # M = 8, 30, 64 (+128 for PRDCritic)
+    python benchmarks/critic_scaling.py              # M = 8, 30, 64 (+128, 256 for PRDCritic)
     python benchmarks/critic_scaling.py --agents 8 30 --repeats 3
     python benchmarks/critic_scaling.py --linear-head  # the paper's head, as training uses
+    python benchmarks/critic_scaling.py --agents 256 --prd-only-agents  # naive skipped, says why
+    python benchmarks/critic_scaling.py --precisions fp32  # float32 rows only
+    python benchmarks/critic_scaling.py --threads 1  # steadier on a busy machine
 """
 from __future__ import annotations
 
@@ -25,6 +30,9 @@ import torch
 from torchrl_prd import PRDCritic
 
 OBS_DIM, N_ACTIONS, T = 8, 5, 50
+#: row label -> autocast dtype (None: plain float32)
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
+DEFAULT_THREADS = torch.get_num_threads()
 
 
 def naive_forward(net, obs, action, probs):
@@ -34,6 +42,7 @@ def naive_forward(net, obs, action, probs):
     M = obs.shape[-2]
     u_act = net.attention_values(net.value_state(e), action)
     u_pol = net.attention_values(net.value_state(e), probs)
+    w = w.to(u_act.dtype)  # under autocast the product runs in the autocast dtype
     is_i = torch.eye(M, dtype=torch.bool).view(1, M, M, 1)  # [1, M(i), M(k), 1]
     u = torch.where(is_i, u_pol.unsqueeze(-3), u_act.unsqueeze(-3))  # [T, M(i), M(k), d]
     weighted = w.unsqueeze(-3).unsqueeze(-1) * u.unsqueeze(-2)  # [T, M(i), M(k), M(j), d]
@@ -49,17 +58,15 @@ def inputs(M: int, seed: int = 0):
     return obs, action.float(), probs
 
 
-def run_one(impl: str, M: int, repeats: int, hidden_dim: int | None) -> dict:
+def run_one(impl: str, M: int, repeats: int, hidden_dim: int | None, precision: str) -> dict:
     """Time forward+backward of one implementation; report its peak memory in MiB."""
     torch.manual_seed(0)
     net = PRDCritic(M, OBS_DIM, N_ACTIONS, hidden_dim=hidden_dim).module
     obs, action, probs = inputs(M)
-    forward = net if impl == "prd" else (lambda *x: naive_forward(net, *x))
 
     def step():
-        out = forward(obs, action, probs)
-        value = out[0] if isinstance(out, tuple) else out
-        value.sum().backward()
+        value = _forward(impl, net, obs, action, probs, precision)
+        value.float().sum().backward()
 
     step()  # warm-up: loads kernels and thread pools, which are nobody's peak
     net.zero_grad(set_to_none=True)
@@ -96,17 +103,29 @@ def _reset_peak_rss() -> None:
         f.write("5")
 
 
-def check_agreement(M: int, hidden_dim: int | None) -> float:
+def _forward(impl: str, net, obs, action, probs, precision: str) -> torch.Tensor:
+    """``V`` ``[T, M, M, 1]`` of PRDCritic (``"prd"``) or the naive form, in ``precision``."""
+    dtype = PRECISIONS[precision]
+    with torch.autocast("cpu", dtype or torch.bfloat16, enabled=dtype is not None):
+        if impl == "prd":
+            return net(obs, action, probs)[0]
+        return naive_forward(net, obs, action, probs)
+
+
+def check_agreement(M: int, hidden_dim: int | None, precision: str) -> float:
+    """max |V_PRD − V_naive| with PRDCritic in ``precision`` and the naive form in float32."""
     torch.manual_seed(0)
     net = PRDCritic(M, OBS_DIM, N_ACTIONS, hidden_dim=hidden_dim).module
     obs, action, probs = inputs(M)
     with torch.no_grad():
-        return (net(obs, action, probs)[0] - naive_forward(net, obs, action, probs)).abs().max().item()
+        value = _forward("prd", net, obs, action, probs, precision).float()
+        return (value - naive_forward(net, obs, action, probs)).abs().max().item()
 
 
-def naive_bytes(M: int, d: int = 128) -> int:
+def naive_bytes(M: int, precision: str = "fp32", d: int = 128) -> int:
     """Peak of the naive form, about two [T, M, M, M, d] tensors (1.4 GiB measured at M = 30)."""
-    return 2 * T * M**3 * d * 4
+    element = 4 if PRECISIONS[precision] is None else PRECISIONS[precision].itemsize
+    return 2 * T * M**3 * d * element
 
 
 def available_bytes() -> int:
@@ -115,10 +134,15 @@ def available_bytes() -> int:
     return int(info["MemAvailable"].split()[0]) * 1024
 
 
-def _run_single(impl: str, M: int, repeats: int, hidden: int | None, env: dict) -> dict | None:
+def _run_single(
+    impl: str, M: int, repeats: int, hidden: int | None, precision: str, env: dict
+) -> dict | None:
     head = ["--hidden-dim", str(hidden)] if hidden is not None else ["--linear-head"]
+    single = ["--single", impl, str(M), "--precisions", precision]
+    if torch.get_num_threads() != DEFAULT_THREADS:
+        single += ["--threads", str(torch.get_num_threads())]
     proc = subprocess.run(
-        [sys.executable, __file__, "--single", impl, str(M), "--repeats", str(repeats), *head],
+        [sys.executable, __file__, *single, "--repeats", str(repeats), *head],
         capture_output=True,
         text=True,
         env=env,
@@ -128,14 +152,15 @@ def _run_single(impl: str, M: int, repeats: int, hidden: int | None, env: dict) 
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def measure(impl: str, M: int, repeats: int, hidden: int | None) -> dict | None:
+def measure(impl: str, M: int, repeats: int, hidden: int | None, precision: str) -> dict | None:
     """Time in a plain process; peak memory in one where glibc unmaps every freed large block.
 
     A fixed mmap threshold makes the resident set track live memory (otherwise the warm-up's
     freed blocks stay resident), but it slows allocation-heavy code, so it is not timed.
     """
-    timed = _run_single(impl, M, repeats, hidden, dict(os.environ))
-    sized = _run_single(impl, M, 1, hidden, {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
+    timed = _run_single(impl, M, repeats, hidden, precision, dict(os.environ))
+    sized_env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
+    sized = _run_single(impl, M, 1, hidden, precision, sized_env)
     if timed is None or sized is None:
         return None
     return {"time_s": timed["time_s"], "peak_mib": sized["peak_mib"]}
@@ -144,48 +169,64 @@ def measure(impl: str, M: int, repeats: int, hidden: int | None) -> dict | None:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[8, 30, 64])
-    parser.add_argument("--prd-only-agents", type=int, nargs="*", default=[128])
+    parser.add_argument("--prd-only-agents", type=int, nargs="*", default=[128, 256])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--hidden-dim", type=int, default=128,
                         help="width of the critic's output MLP (PRDCritic's default)")
     parser.add_argument("--linear-head", action="store_true",
                         help="the paper's single linear output layer (hidden_dim=None), as the "
                         "training config uses")
+    parser.add_argument("--precisions", nargs="+", choices=list(PRECISIONS),
+                        default=list(PRECISIONS),
+                        help="float32 and/or bfloat16 autocast rows for every size")
+    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+                        help="torch threads (1 gives steadier times on a machine that is busy)")
     parser.add_argument("--single", nargs=2, metavar=("IMPL", "M"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     hidden = None if args.linear_head else args.hidden_dim
     if args.single:
-        print(json.dumps(run_one(args.single[0], int(args.single[1]), args.repeats, hidden)))
+        impl, M = args.single[0], int(args.single[1])
+        print(json.dumps(run_one(impl, M, args.repeats, hidden, args.precisions[0])))
         return
 
-    torch.set_num_threads(torch.get_num_threads())
     head = "linear output layer" if hidden is None else f"output MLP with {hidden} hidden units"
     print(f"PRDCritic vs naive [T, M, M, M, d] critic; T={T}, d=128, obs={OBS_DIM}, A={N_ACTIONS}, "
           f"{head}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; fwd+bwd, best of {args.repeats}")
     header = (
-        f"{'M':>4} | {'max |ΔV|':>9} | {'PRD ms':>9} | {'naive ms':>9} | {'speed-up':>8} | "
-        f"{'PRD MiB':>8} | {'naive MiB':>9} | {'mem ratio':>9}"
+        f"{'M':>4} | {'prec':>4} | {'max |ΔV|':>9} | {'PRD ms':>9} | {'naive ms':>9} | "
+        f"{'speed-up':>8} | {'PRD MiB':>8} | {'naive MiB':>9} | {'mem ratio':>9}"
     )
     print(header)
     print("-" * len(header))
-    for M in [*args.agents, *args.prd_only_agents]:
-        prd = measure("prd", M, args.repeats, hidden)
-        naive = None
-        if M in args.agents:
-            if naive_bytes(M) < 0.8 * available_bytes():
-                naive = measure("naive", M, args.repeats, hidden)
-            else:
-                print(f"  (naive at M={M} skipped: needs ~{naive_bytes(M) / 2**30:.0f} GiB)")
-        diff = f"{check_agreement(M, hidden):9.1e}" if M in args.agents and M <= 30 else f"{'—':>9}"
-        naive_ms = f"{naive['time_s'] * 1e3:9.1f}" if naive else f"{'—':>9}"
-        naive_mib = f"{naive['peak_mib']:9.0f}" if naive else f"{'—':>9}"
-        speed = f"{naive['time_s'] / prd['time_s']:7.1f}×" if naive else f"{'—':>8}"
-        mem = f"{naive['peak_mib'] / max(prd['peak_mib'], 1e-3):8.1f}×" if naive else f"{'—':>9}"
-        print(
-            f"{M:>4} | {diff} | {prd['time_s'] * 1e3:9.1f} | {naive_ms} | {speed} | "
-            f"{prd['peak_mib']:8.0f} | {naive_mib} | {mem}"
-        )
+    for M in sorted({*args.agents, *args.prd_only_agents}):
+        for precision in args.precisions:
+            prd = measure("prd", M, args.repeats, hidden, precision)
+            if prd is None:
+                print(f"  (PRDCritic at M={M}, {precision} failed, e.g. killed for memory)")
+                continue
+            naive = None
+            if M in args.agents:
+                need, have = naive_bytes(M, precision), available_bytes()
+                if need < 0.8 * have:
+                    naive = measure("naive", M, args.repeats, hidden, precision)
+                    if naive is None:
+                        print(f"  (naive at M={M}, {precision} failed, e.g. killed for memory)")
+                else:
+                    print(f"  (naive at M={M}, {precision} skipped: needs ~{need / 2**30:.0f} GiB, "
+                          f"{have / 2**30:.0f} GiB available)")
+            checked = M in args.agents and M <= 30
+            diff = f"{check_agreement(M, hidden, precision):9.1e}" if checked else f"{'—':>9}"
+            naive_ms = f"{naive['time_s'] * 1e3:9.1f}" if naive else f"{'—':>9}"
+            naive_mib = f"{naive['peak_mib']:9.0f}" if naive else f"{'—':>9}"
+            speed = f"{naive['time_s'] / prd['time_s']:7.1f}×" if naive else f"{'—':>8}"
+            ratio = naive["peak_mib"] / max(prd["peak_mib"], 1e-3) if naive else None
+            mem = f"{ratio:8.1f}×" if naive else f"{'—':>9}"
+            print(
+                f"{M:>4} | {precision:>4} | {diff} | {prd['time_s'] * 1e3:9.1f} | {naive_ms} | "
+                f"{speed} | {prd['peak_mib']:8.0f} | {naive_mib} | {mem}"
+            )
 
 
 if __name__ == "__main__":
