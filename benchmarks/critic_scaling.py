@@ -11,6 +11,7 @@ as training does with mixed precision; ``max |ΔV|`` is always against the naive
     python benchmarks/critic_scaling.py              # M = 8, 30, 64 (+128, 256 for PRDCritic)
     python benchmarks/critic_scaling.py --agents 8 30 --repeats 3
     python benchmarks/critic_scaling.py --linear-head  # the paper's head, as training uses
+    python benchmarks/critic_scaling.py --agents 30 --prd-only-agents --compile  # + torch.compile
     python benchmarks/critic_scaling.py --agents 256 --prd-only-agents  # naive skipped, says why
     python benchmarks/critic_scaling.py --precisions fp32  # float32 rows only
     python benchmarks/critic_scaling.py --threads 1  # steadier on a busy machine
@@ -63,12 +64,16 @@ def run_one(impl: str, M: int, repeats: int, hidden_dim: int | None, precision: 
     torch.manual_seed(0)
     net = PRDCritic(M, OBS_DIM, N_ACTIONS, hidden_dim=hidden_dim).module
     obs, action, probs = inputs(M)
+    if impl == "compiled":  # torch.compile (inductor) of the same module
+        net, impl = torch.compile(net), "prd"
 
     def step():
         value = _forward(impl, net, obs, action, probs, precision)
         value.float().sum().backward()
 
-    step()  # warm-up: loads kernels and thread pools, which are nobody's peak
+    start = time.perf_counter()
+    step()  # warm-up: loads kernels and thread pools (and compiles), which are nobody's peak
+    first_call = time.perf_counter() - start
     net.zero_grad(set_to_none=True)
     gc.collect()
     _reset_peak_rss()
@@ -80,7 +85,7 @@ def run_one(impl: str, M: int, repeats: int, hidden_dim: int | None, precision: 
         start = time.perf_counter()
         step()
         times.append(time.perf_counter() - start)
-    return {"time_s": min(times), "peak_mib": max(peak, 0.0)}
+    return {"time_s": min(times), "peak_mib": max(peak, 0.0), "first_call_s": first_call}
 
 
 def _status_mib(field: str) -> float:
@@ -181,6 +186,8 @@ def main():
                         help="float32 and/or bfloat16 autocast rows for every size")
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS,
                         help="torch threads (1 gives steadier times on a machine that is busy)")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile'd PRDCritic (first call = compile time)")
     parser.add_argument("--single", nargs=2, metavar=("IMPL", "M"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -227,6 +234,23 @@ def main():
                 f"{M:>4} | {precision:>4} | {diff} | {prd['time_s'] * 1e3:9.1f} | {naive_ms} | "
                 f"{speed} | {prd['peak_mib']:8.0f} | {naive_mib} | {mem}"
             )
+    if args.compile:
+        compare_compiled(sorted(args.agents), args.repeats, hidden, args.precisions)
+
+
+def compare_compiled(agents, repeats: int, hidden: int | None, precisions) -> None:
+    """Eager PRDCritic against its ``torch.compile`` form, side by side."""
+    header = f"{'M':>4} | {'prec':>4} | {'eager ms':>9} | {'compiled ms':>11} | {'compile s':>9}"
+    print("\ntorch.compile (inductor, default mode)\n" + header + "\n" + "-" * len(header))
+    for M in agents:
+        for precision in precisions:
+            eager = _run_single("prd", M, repeats, hidden, precision, dict(os.environ))
+            compiled = _run_single("compiled", M, repeats, hidden, precision, dict(os.environ))
+            if eager is None or compiled is None:
+                print(f"  (M={M}, {precision}: a run failed)")
+                continue
+            print(f"{M:>4} | {precision:>4} | {eager['time_s'] * 1e3:9.1f} | "
+                  f"{compiled['time_s'] * 1e3:11.1f} | {compiled['first_call_s']:9.1f}")
 
 
 if __name__ == "__main__":
