@@ -20,6 +20,9 @@ from torchrl.objectives.value.functional import (
 # TorchRL's vectorised forms build a geometric series in γλ and fail when it underflows
 # (γλ < 1e-7, e.g. λ = 0); the loop forms compute the same quantity there.
 _MIN_VECTORISED_GAMMA_LAMBDA = 1e-7
+# on CPU the loop over time wins from about this many elements on (benchmarks/value_estimators.py)
+_LOOP_ON_CPU_FROM_ELEMENTS = 2**15
+
 
 __all__ = [
     "time_dim_of",
@@ -75,6 +78,19 @@ def expand_as_value(signal: torch.Tensor, value: torch.Tensor, name: str) -> tor
         ) from None
 
 
+def _vectorised(gamma: float, lmbda: float, value: torch.Tensor) -> bool:
+    """Whether to use TorchRL's vectorised form (a convolution over time) or its loop over time.
+
+    On CPU the loop is several times faster on large pairwise batches (T = 50,
+    ``[32, 50, 30, 30, 1]``: GAE 13 ms vs 57 ms, TD(λ) 9 ms vs 59 ms) and slower on small ones
+    (``[2, 50, 8, 8, 1]``: TD(λ) 1.5 ms vs 0.4 ms), see ``benchmarks/value_estimators.py``; on a
+    GPU the vectorised form saves T kernel launches.
+    """
+    if gamma * lmbda < _MIN_VECTORISED_GAMMA_LAMBDA:
+        return False
+    return value.device.type != "cpu" or value.numel() < _LOOP_ON_CPU_FROM_ELEMENTS
+
+
 def gae(
     gamma: float,
     lmbda: float,
@@ -97,7 +113,7 @@ def gae(
     terminated = expand_as_value(terminated, value, "terminated")
     fn = (
         vec_generalized_advantage_estimate
-        if gamma * lmbda >= _MIN_VECTORISED_GAMMA_LAMBDA
+        if _vectorised(gamma, lmbda, value)
         else generalized_advantage_estimate
     )
     advantage, _ = fn(gamma, lmbda, value, next_value, reward, done, terminated, time_dim=time_dim)
@@ -120,7 +136,7 @@ def td_lambda_return(
     terminated = expand_as_value(terminated, next_value, "terminated")
     fn = (
         vec_td_lambda_return_estimate
-        if gamma * lmbda >= _MIN_VECTORISED_GAMMA_LAMBDA
+        if _vectorised(gamma, lmbda, next_value)
         else td_lambda_return_estimate
     )
     return fn(gamma, lmbda, next_value, reward, done, terminated, time_dim=time_dim)
