@@ -157,10 +157,9 @@ def fit_critic(
             f"critic minibatches ({minibatches}) must not exceed the batch's "
             f"{n_envs} environments (its first dimension)"
         )
-    critic_loss = getattr(loss, "critic_loss", None)
-    if critic_loss is None:
-        critic_loss = loss
-    else:
+    critic_loss = loss
+    if hasattr(loss, "with_policy_inputs"):  # CreditAssignmentLoss: the actor runs once
+        critic_loss = loss.critic_loss
         with autocast(precision, _device(data)):
             data = loss.with_policy_inputs(data)
     for index in torch.randperm(n_envs, device=data.device).tensor_split(minibatches):
