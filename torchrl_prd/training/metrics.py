@@ -14,7 +14,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_prd.objectives import PRDLoss
-from torchrl_prd.training.precision import autocast
+from torchrl_prd.training.precision import autocast, data_device
 
 __all__ = [
     "attention_recovery",
@@ -139,7 +139,7 @@ def relevance_metrics(
     streams (:func:`~torchrl_prd.analysis.attention_recovery`). The critic runs at the
     training's ``precision`` (its weights come out fp32 either way).
     """
-    with autocast(precision, data.device):
+    with autocast(precision, data_device(data)):
         weight = loss.attention_weight(data)
     relevant = weight > loss.relevance_threshold
     precision, recall = relevant_set_precision_recall(relevant, influence)

@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["PRECISIONS", "AutocastPolicy", "autocast", "check_precision"]
+__all__ = ["PRECISIONS", "AutocastPolicy", "autocast", "check_precision", "data_device"]
 
 #: ``optim.precision`` -> the autocast dtype (``None``: plain fp32)
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
@@ -36,6 +36,14 @@ def autocast(precision: str, device: torch.device | str | None = "cpu"):
         return contextlib.nullcontext()
     device_type = torch.device("cpu" if device is None else device).type
     return torch.autocast(device_type, dtype=dtype)
+
+
+def data_device(data: TensorDictBase) -> torch.device:
+    """Where ``data``'s tensors live, for :func:`autocast` (a tensordict without a device:
+    its first leaf's, so that CUDA data does not get a CPU autocast)."""
+    if data.device is not None:
+        return data.device
+    return next(iter(data.values(True, True))).device
 
 
 class AutocastPolicy(TensorDictModuleBase):

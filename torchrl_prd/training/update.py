@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
-from torchrl_prd.training.precision import autocast
+from torchrl_prd.training.precision import autocast, data_device
 
 __all__ = [
     "NonFiniteLossError",
@@ -49,10 +49,10 @@ def fixed_advantage(
     estimator on the detached critic, as their ``forward`` does when none is given.
     """
     if hasattr(loss, "compute_advantage"):
-        with autocast(precision, _device(data)):
+        with autocast(precision, data_device(data)):
             return loss.compute_advantage(data)
     data = data.clone(False)
-    with torch.no_grad(), autocast(precision, _device(data)):
+    with torch.no_grad(), autocast(precision, data_device(data)):
         loss.value_estimator(
             data,
             params=loss.critic_network_params.detach(),
@@ -94,7 +94,7 @@ def optimise(
             order = torch.randperm(frames.shape[0], device=frames.device)
             batches = tuple(frames[index] for index in order.tensor_split(minibatches))
         for batch in batches:
-            with autocast(precision, _device(batch)):
+            with autocast(precision, data_device(batch)):
                 terms = loss(batch)
             _check_finite(terms)
             actor_optim.zero_grad(set_to_none=True)
@@ -104,13 +104,6 @@ def optimise(
                 _clipped_step(optim, max_grad_norm)
             first = terms.detach() if first is None else first
     return first
-
-
-def _device(data: TensorDictBase) -> torch.device:
-    """Where ``data``'s tensors live (a tensordict without a device: its first leaf's)."""
-    if data.device is not None:
-        return data.device
-    return next(iter(data.values(True, True))).device
 
 
 def _check_finite(terms: TensorDictBase) -> None:
@@ -160,10 +153,10 @@ def fit_critic(
     critic_loss = loss
     if hasattr(loss, "with_policy_inputs"):  # CreditAssignmentLoss: the actor runs once
         critic_loss = loss.critic_loss
-        with autocast(precision, _device(data)):
+        with autocast(precision, data_device(data)):
             data = loss.with_policy_inputs(data)
     for index in torch.randperm(n_envs, device=data.device).tensor_split(minibatches):
-        with autocast(precision, _device(data)):
+        with autocast(precision, data_device(data)):
             terms = critic_loss(data[index])
         _check_finite(terms)
         critic_optim.zero_grad(set_to_none=True)
