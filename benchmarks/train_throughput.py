@@ -264,9 +264,10 @@ def profile_update(run: TrainingRun, data, influence) -> None:
         return out, time.perf_counter() - start
 
     parts = {}
+    batch = data  # as collected: what the critic-only steps get in training
     if hasattr(loss, "compute_advantage"):
         data, parts["advantage (value estimator, no grad)"] = timed(
-            lambda: loss.compute_advantage(data)
+            lambda: loss.compute_advantage(batch)
         )
     terms, parts["loss forward (actor + critic, grad)"] = timed(lambda: loss(data))
     total = terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]
@@ -281,8 +282,8 @@ def profile_update(run: TrainingRun, data, influence) -> None:
     )
     steps = critic_minibatches(cfg)
     _, parts[f"critic-only steps ({steps})"] = timed(
-        lambda: fit_critic(
-            loss, data, run.critic_optim, minibatches=steps,
+        lambda: fit_critic(  # on the collected batch: targets recomputed per step, as in training
+            loss, batch, run.critic_optim, minibatches=steps,
             max_grad_norm=cfg.optim.max_grad_norm, target_updater=run.target_updater,
             precision=precision,
         )
