@@ -74,6 +74,7 @@ from torchrl_prd.envs import influence_graph, task_info_keys, TASKS
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import (
     build,
+    clipped_step,
     critic_minibatches,
     episode_metrics,
     fit_critic,
@@ -273,13 +274,10 @@ def profile_update(run: TrainingRun, data, influence) -> None:
     total = terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]
     _, parts["backward"] = timed(total.backward)
     _, parts["clip + optimiser steps"] = timed(
-        lambda: [
-            (torch.nn.utils.clip_grad_norm_(
-                [p for g in o.param_groups for p in g["params"]], cfg.optim.max_grad_norm),
-             o.step(), o.zero_grad(set_to_none=True))
-            for o in (run.actor_optim, run.critic_optim)
-        ]
+        lambda: [clipped_step(o, cfg.optim.max_grad_norm) for o in (run.actor_optim, run.critic_optim)]
     )
+    for optim in (run.actor_optim, run.critic_optim):
+        optim.zero_grad(set_to_none=True)
     steps = critic_minibatches(cfg)
     _, parts[f"critic-only steps ({steps})"] = timed(
         lambda: fit_critic(  # on the collected batch: targets recomputed per step, as in training

@@ -41,6 +41,7 @@ from torchrl_prd.training.metrics import (
 from torchrl_prd.training.run import build, load_policy, restore, stored_config, TrainingRun
 from torchrl_prd.training.schema import TrainingConfig
 from torchrl_prd.training.update import (
+    clipped_step,
     fit_critic,
     fixed_advantage,
     make_optimizers,
@@ -55,6 +56,7 @@ __all__ = [
     "check_resume",
     "CheckpointError",
     "CheckpointNotFoundError",
+    "clipped_step",
     "ConfigError",
     "critic_minibatches",
     "env_dims",

@@ -16,6 +16,7 @@ from torchrl_prd.training.precision import autocast, data_device
 
 __all__ = [
     "NonFiniteLossError",
+    "clipped_step",
     "fit_critic",
     "fixed_advantage",
     "make_optimizers",
@@ -101,7 +102,7 @@ def optimise(
             critic_optim.zero_grad(set_to_none=True)
             (terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]).backward()
             for optim in (actor_optim, critic_optim):
-                _clipped_step(optim, max_grad_norm)
+                clipped_step(optim, max_grad_norm)
             first = terms.detach() if first is None else first
     return first
 
@@ -112,7 +113,8 @@ def _check_finite(terms: TensorDictBase) -> None:
             raise NonFiniteLossError(name, f"{name} is {value.item()}")
 
 
-def _clipped_step(optim: torch.optim.Optimizer, max_grad_norm: float) -> None:
+def clipped_step(optim: torch.optim.Optimizer, max_grad_norm: float) -> None:
+    """Clip the gradient norm of ``optim``'s parameters to ``max_grad_norm``, then step."""
     params = [p for group in optim.param_groups for p in group["params"]]
     torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
     optim.step()
@@ -161,7 +163,7 @@ def fit_critic(
         _check_finite(terms)
         critic_optim.zero_grad(set_to_none=True)
         terms["loss_critic"].backward()
-        _clipped_step(critic_optim, max_grad_norm)
+        clipped_step(critic_optim, max_grad_norm)
         if target_updater is not None:
             target_updater.step()
     return terms.detach()
