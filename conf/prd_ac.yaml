@@ -32,6 +32,8 @@ model:                    # the networks (make_actor, make_loss's critic)
     qk_norm: true         # LayerNorm on keys and queries: no saturation onto one agent
     center_queries: true  # queries minus their mean over agents: no score shared by every column
     normalizer: entmax15  # entmax15 | sparsemax (sparse: exact zeros in W) | softmax (paper)
+    null_floor: 1.0e-3    # sparse: the null's score is capped so a column's best agent keeps this
+                          # weight (and a gradient); 0: the null can take a column for good
   coma_critic:
     num_cells: [128, 128] # the COMA reference critic's MLP
   ppo_critic:

@@ -79,7 +79,7 @@ def test_first_layout_reads_with_the_options_it_trained_without():
     cfg = validate_config(upgrade_config(OmegaConf.create(FIRST_PRD)))
     assert cfg.model.prd_critic == {
         "embed_dim": 8, "hidden_dim": 12, "null_attention": False, "qk_norm": False,
-        "center_queries": False, "normalizer": "softmax",
+        "center_queries": False, "normalizer": "softmax", "null_floor": 0.0,
     }
     assert cfg.model.coma_critic.num_cells == [12, 12]  # the one width served both critics
     assert cfg.optim.critic_minibatch_episodes == 0  # one critic step per batch back then
@@ -128,6 +128,9 @@ def test_checkpoints_and_runs_of_earlier_versions_restore(layout, tmp_path):
         (["~optim.actor_lr"], "missing option(s): optim.actor_lr"),
         (["model.prd_critic.qk_norm=maybe"],
          "model.prd_critic.qk_norm must be true or false, got 'maybe'"),
+        (["model.prd_critic.normalizer=softmaxx"],
+         "model.prd_critic.normalizer='softmaxx' must be one of ['softmax', 'entmax15'"),
+        (["model.prd_critic.null_floor=0.5"], "model.prd_critic.null_floor=0.5 must be in [0, 0.5)"),
         (["algorithm=coma", "algorithm.target_update_tau=null"],
          "algorithm.target_update_tau must be set for algorithm.loss=coma"),
     ],

@@ -213,6 +213,59 @@ def test_null_slot_parameters_get_gradients():
         assert grad is not None and grad.abs().sum() > 0, name
 
 
+@pytest.mark.parametrize("normalizer", ["entmax15", "sparsemax"])
+def test_a_null_far_ahead_takes_columns_for_good_unless_it_is_live(normalizer):
+    """Past the normaliser's dead zone an uncapped null (null_floor=0) takes every column:
+    the agents' weights *and* the gradients of their scores are exactly zero, so no step can
+    reopen them. The live null caps its lead: the best agent keeps a weight (far below
+    ε = 0.01, so the streams still leave every relevant set) and the keys and queries a
+    gradient."""
+    td = critic_input((4,))
+    for floor in (0.0, 1e-3):
+        torch.manual_seed(3)
+        critic = PRDCritic(M, OBS, A, normalizer=normalizer, null_floor=floor)
+        with torch.no_grad():
+            critic.module.null_logit.fill_(10.0)
+        out = critic(td.clone())
+        out["agents", "pairwise_value"].square().sum().backward()
+        weight = out["agents", "attention_weight"]
+        score_grad = critic.module.query.weight.grad.abs().sum() + critic.module.key.weight.grad.abs().sum()
+        if floor == 0:
+            assert (weight == 0).all() and score_grad == 0
+        else:
+            assert (weight.amax(-2) > 0).all() and (weight.sum(-2) < 0.01).all()
+            assert score_grad > 0
+
+
+@pytest.mark.parametrize("normalizer", ["entmax15", "sparsemax"])
+def test_live_null_leaves_a_lone_agent_exactly_its_floor(normalizer):
+    critic = PRDCritic(1, OBS, A, normalizer=normalizer, null_floor=0.02)
+    with torch.no_grad():
+        critic.module.null_logit.fill_(10.0)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(5, 1, OBS, generator=g)
+    weight = critic.module.attention(critic.module.state_embed(obs))
+    torch.testing.assert_close(weight, torch.full((5, 1, 1), 0.02), rtol=1e-4, atol=1e-6)
+
+
+def test_live_null_leaves_the_softmax_and_a_null_within_reach_untouched():
+    td = critic_input((6,))
+    for normalizer, logit in (("softmax", 10.0), ("entmax15", 0.5)):
+        weights = []
+        for floor in (0.0, 1e-3):
+            torch.manual_seed(4)
+            critic = PRDCritic(M, OBS, A, normalizer=normalizer, null_floor=floor)
+            with torch.no_grad():
+                critic.module.null_logit.fill_(logit)
+            weights.append(critic(td.clone())["agents", "attention_weight"])
+        torch.testing.assert_close(weights[0], weights[1])
+
+
+def test_bad_null_floor_is_named():
+    with pytest.raises(ValueError, match=r"null_floor must be in \[0, 0.5\), got 0.5"):
+        PRDCritic(M, OBS, A, null_floor=0.5)
+
+
 def test_centred_queries_leave_no_preference_shared_by_every_column():
     """With q_j − mean_j q_j the scores of agent k sum to 0 over columns j, so Σ_j log w_kj
     is the same for every agent k: no agent can be favoured by all streams at once."""

@@ -43,6 +43,16 @@ someone's relevant set. The null slot is a key ``κ_0``, a value ``u_0`` and a l
 ``1 − w_0j`` (the share of stream j that no agent's state explains). ``u_0`` carries no action,
 so ``V_ij`` stays independent of ``a_i`` and the cost stays O(M²·d).
 
+A live null (``null_floor``, sparse normalisers). Once the null's score leads a column's best
+agent by the normaliser's dead zone (2 for 1.5-entmax, 1 for sparsemax), every agent of that
+column gets an exact zero weight *and an exact zero gradient*: the column can never reopen,
+and when it happens to every column the critic is a constant for good (seen in training,
+``docs/results.md``). So the null's score is capped at the best agent's score (detached) plus a
+margin below the dead zone, chosen so that against the null alone the best agent keeps weight
+``null_floor`` (default 1e-3, far below ε = 0.01: the stream still leaves every relevant set).
+The best agent's score then keeps a gradient, and the column can reopen when the critic needs
+it. With the softmax every weight is positive and nothing is capped.
+
 Mixed precision. Under ``torch.autocast`` (e.g. ``bfloat16``) the embeddings, keys, queries
 and values run in the autocast dtype, while the scores (the null slot's included) are
 normalised in float32 and everything after attention, where ``u_i^act`` must cancel from row
@@ -96,6 +106,9 @@ class PRDCriticNet(nn.Module):
         normalizer (str): how a column's scores become weights: the sparse ``"entmax15"``
             (default) or ``"sparsemax"`` (:mod:`torchrl_prd.modules.entmax`), which give exact
             zeros, or ``"softmax"`` (the paper).
+        null_floor (float): with the null slot and a sparse normaliser, the weight a column's
+            best agent keeps against the null alone (module docstring), in ``[0, 0.5)``;
+            ``0`` lets the null take a column outright, which is absorbing. Defaults to 1e-3.
     """
 
     def __init__(
@@ -113,6 +126,7 @@ class PRDCriticNet(nn.Module):
         qk_norm: bool = True,
         center_queries: bool = True,
         normalizer: str = "entmax15",
+        null_floor: float = 1e-3,
     ):
         super().__init__()
         if n_agents < 1 or observation_dim < 1 or n_actions < 1:
@@ -120,6 +134,8 @@ class PRDCriticNet(nn.Module):
                 f"n_agents, observation_dim and n_actions must be positive, got "
                 f"{n_agents}, {observation_dim}, {n_actions}"
             )
+        if not 0 <= null_floor < 0.5:
+            raise ValueError(f"null_floor must be in [0, 0.5), got {null_floor}")
         self.n_agents = n_agents
         self.observation_dim = observation_dim
         self.n_actions = n_actions
@@ -138,6 +154,9 @@ class PRDCriticNet(nn.Module):
         self.center_queries = center_queries
         self.normalizer = normalizer
         self._normalize = _normalizer(normalizer)
+        self.null_floor = null_floor
+        # how far the null's score may lead the best agent's (None: no cap)
+        self._null_margin = _null_margin(normalizer, null_floor) if null_attention else None
         # f([e_k, a_k]) = act(W_e e_k + W_a a_k + b): the state part is shared by u^act, u^pol
         self.value_state = nn.Linear(embed_dim, embed_dim)
         self.value_action = nn.Linear(n_actions, embed_dim, bias=False)
@@ -182,6 +201,10 @@ class PRDCriticNet(nn.Module):
         if self.center_queries:  # drop κ_k · mean_j q_j: a preference every column shares
             offset = offset - scale * scores.mean(-1, keepdim=True)
         scores = torch.add(offset, scores, alpha=scale)
+        if self._null_margin is not None:  # a live null: the best agent stays in the support
+            best = scores[..., :-1, :].detach().amax(-2, keepdim=True)
+            null = torch.minimum(scores[..., -1:, :], best + self._null_margin)
+            scores = torch.cat([scores[..., :-1, :], null], -2)
         weight = self._normalize(scores, dim=-2)
         if self.null_key is None:
             return weight, None
@@ -302,6 +325,21 @@ def _normalizer(name: str):
     return {"softmax": torch.softmax, "entmax15": entmax15, "sparsemax": sparsemax}[name]
 
 
+def _null_margin(normalizer: str, floor: float) -> float | None:
+    """The lead over the best agent's score at which the null leaves that agent ``floor``.
+
+    For two scores a gap ``m`` apart, 1.5-entmax ``[x/2 − τ]²`` gives the lower one
+    ``floor`` at ``m = 2(√(1 − floor) − √floor)`` and sparsemax ``[x − τ]`` at ``m = 1 − 2 floor``;
+    beyond those gaps (2 and 1 at ``floor = 0``) it gets an exact zero. The softmax has no
+    such gap (``None``), nor does a zero floor (the uncapped null).
+    """
+    if normalizer == "softmax" or floor == 0:
+        return None
+    if normalizer == "entmax15":
+        return 2 * (math.sqrt(1 - floor) - math.sqrt(floor))
+    return 1 - 2 * floor  # sparsemax
+
+
 def _pair_head(per_column, per_agent, weight, activation, last_weight, last_bias):
     hidden = torch.addcmul(per_column.unsqueeze(-3), weight.unsqueeze(-1), per_agent.unsqueeze(-2))
     return nn.functional.linear(activation(hidden), last_weight, last_bias)
@@ -394,6 +432,10 @@ class PRDCritic(TensorDictModule):
         normalizer (str): ``"entmax15"`` (default), ``"sparsemax"`` or ``"softmax"`` (the
             paper): sparse normalisers put exact zeros in W, so a relevant set is read without
             tuning ε; a stream whose agents all drop out of the support gives them no credit.
+        null_floor (float): under a sparse normaliser the null's score is capped so that a
+            column's best agent keeps at least this weight against it, and with it a gradient
+            (module docstring); ``0`` is the uncapped null, whose full columns never reopen.
+            Defaults to 1e-3.
         group (str): the agent group key. Defaults to ``"agents"``.
 
     Examples:
@@ -431,6 +473,7 @@ class PRDCritic(TensorDictModule):
         qk_norm: bool = True,
         center_queries: bool = True,
         normalizer: str = "entmax15",
+        null_floor: float = 1e-3,
         group: str = "agents",
     ):
         net = PRDCriticNet(
@@ -446,6 +489,7 @@ class PRDCritic(TensorDictModule):
             qk_norm=qk_norm,
             center_queries=center_queries,
             normalizer=normalizer,
+            null_floor=null_floor,
         )
         super().__init__(
             net,

@@ -101,6 +101,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             qk_norm=cfg.model.prd_critic.qk_norm,
             center_queries=cfg.model.prd_critic.center_queries,
             normalizer=cfg.model.prd_critic.normalizer,
+            null_floor=cfg.model.prd_critic.null_floor,
             continuous_actions=has_continuous_actions(env),
         )
         loss = PRDLoss(

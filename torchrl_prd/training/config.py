@@ -22,6 +22,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_prd.envs import check_task, TASKS
+from torchrl_prd.modules.prd_critic import NORMALIZERS
 from torchrl_prd.objectives import PRD_MODES
 from torchrl_prd.training.precision import PRECISIONS
 from torchrl_prd.training.schema import OPTIONAL, option_types, PRD_ONLY_KEYS
@@ -132,6 +133,7 @@ ADDED_SINCE = {
     "model.prd_critic.qk_norm": False,
     "model.prd_critic.center_queries": False,
     "model.prd_critic.normalizer": "softmax",
+    "model.prd_critic.null_floor": 0.0,
     "task.continuous_actions": False,
     "optim.critic_minibatch_episodes": 0,
     "optim.precision": "fp32",
@@ -141,6 +143,15 @@ ADDED_SINCE = {
 # sections added since: a run saved before never used them, any value rebuilds it
 SECTIONS_ADDED_SINCE = {"model.ppo_critic": {"num_cells": [128, 128]}}
 _ABSENT = object()
+
+
+def _check_prd_critic(critic: DictConfig) -> None:
+    if critic.normalizer not in NORMALIZERS:
+        raise ConfigError(
+            f"model.prd_critic.normalizer={critic.normalizer!r} must be one of {list(NORMALIZERS)}"
+        )
+    if not 0 <= critic.null_floor < 0.5:
+        raise ConfigError(f"model.prd_critic.null_floor={critic.null_floor} must be in [0, 0.5)")
 
 
 def _pop(tree: dict, key: str) -> Any:
@@ -276,6 +287,7 @@ def validate_config(cfg: DictConfig) -> DictConfig:
         if algo.clip_epsilon is not None and not 0 < algo.clip_epsilon < 1:
             raise ConfigError(f"algorithm.clip_epsilon={algo.clip_epsilon} must be in (0, 1)")
         _in_unit_interval(cfg, "algorithm.gae_lambda")
+        _check_prd_critic(cfg.model.prd_critic)
     elif algo.loss == "ppo":
         _check_ppo(cfg)
     elif algo.target_update_tau is None:

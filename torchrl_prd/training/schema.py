@@ -50,6 +50,7 @@ class PRDCriticConfig:
     qk_norm: bool
     center_queries: bool
     normalizer: str  # softmax | entmax15 | sparsemax
+    null_floor: float  # the weight a column's best agent keeps against the null (sparse only)
 
 
 @dataclass
