@@ -85,6 +85,7 @@ def test_first_layout_reads_with_the_options_it_trained_without():
     assert cfg.optim.critic_minibatch_episodes == 0  # one critic step per batch back then
     assert cfg.algorithm.keep_own_stream is False
     assert cfg.algorithm.relevance_threshold.per_agent is False
+    assert cfg.algorithm.shared_warmup_episodes == 0
 
 
 def test_a_config_written_in_an_old_layout_warns_naming_the_new_keys():

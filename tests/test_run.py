@@ -41,6 +41,16 @@ def test_epsilon_advances_per_episode_not_per_batch():
     assert float(run.loss.relevance_threshold) == pytest.approx(0.01 * 6 / 10)
 
 
+def test_shared_warm_up_falls_per_episode_and_resumes(tmp_path):
+    run = build(tiny_config("algorithm.shared_warmup_episodes=12"))
+    for data in collect(run, 2):
+        run.update(data)
+    assert run.warmup.step_count == 6 and float(run.loss.dropped_stream_weight) == 0.5
+    restored = restore(run.save(tmp_path / "last.pt"))
+    assert restored.warmup.step_count == 6 and float(restored.loss.dropped_stream_weight) == 0.5
+    assert build(tiny_config()).warmup is None  # off by default (the paper's hard gate)
+
+
 @pytest.mark.parametrize("algorithm", sorted(FAMILIES))
 def test_target_critic_moves_by_a_soft_update_after_each_update(algorithm):
     cfg = tiny_config(f"algorithm={algorithm}", "optim.critic_minibatch_episodes=0",
@@ -97,6 +107,7 @@ def test_restore_gives_back_the_state_of_everything_build_made(algorithm, tmp_pa
         assert saved[optim]["state"]  # the optimisers have stepped
         assert_same_tensors(saved[optim], loaded[optim])
     assert saved["threshold"] == loaded["threshold"]
+    assert saved["warmup"] == loaded["warmup"]
     assert (restored.iteration, restored.frames, restored.episodes) == (2, 30, 6)
     assert OmegaConf.to_container(restored.cfg) == OmegaConf.to_container(run.cfg)
     # the restored actor is the trained one (its parameters are the loss's)

@@ -12,3 +12,4 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   end: 0.01
   episodes: 15000
   per_agent: false      # true: start and end are fractions c of uniform attention, ε = c / M
+shared_warmup_episodes: 0  # N > 0: dropped streams keep a weight falling 1 -> 0 over N episodes

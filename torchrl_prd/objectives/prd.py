@@ -34,6 +34,7 @@ def credit_gate(
     mode: str = "prd",
     threshold: float | torch.Tensor = 0.01,
     keep_own_stream: bool = False,
+    dropped_stream_weight: float | torch.Tensor = 0.0,
 ) -> torch.Tensor:
     r"""The gate :math:`g_{ij}` ``[*B, M, M]`` in :math:`A_i = \sum_j g_{ij} \hat A_{ij}`, detached.
 
@@ -48,7 +49,8 @@ def credit_gate(
 
     ``"prd_soft"`` rescales the attention per reward stream so that the most-attended agent
     gets full credit: uniform attention gives Shared-AC, one-hot attention the hard relevant
-    set.
+    set. A ``dropped_stream_weight`` β > 0 then blends the gate toward Shared-AC,
+    ``g_ij + β (1 − g_ij)``: the streams a mode drops keep weight β.
 
     Args:
         attention_weight (torch.Tensor): ``[*B, M, M]``, ``[..., i, j] = w_ij``.
@@ -56,6 +58,8 @@ def credit_gate(
         threshold (float or torch.Tensor): ε of ``"prd"``. Defaults to 0.01.
         keep_own_stream (bool): in the PRD modes, ``g_ii = 1`` whatever agent i's
             self-attention. Defaults to ``False`` (the paper).
+        dropped_stream_weight (float or torch.Tensor): β in ``[0, 1]``, the weight left to
+            the streams the gate drops (1: Shared-AC). Defaults to 0.
     """
     if mode not in PRD_MODES:
         raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
@@ -64,12 +68,14 @@ def credit_gate(
         return torch.ones_like(w)
     eye = torch.eye(w.shape[-1], dtype=torch.bool, device=w.device)
     if mode == "greedy":
-        return eye.to(w.dtype).expand_as(w)
-    if mode == "prd":
+        gate = eye.to(w.dtype).expand_as(w)
+    elif mode == "prd":
         gate = (w > threshold).to(w.dtype)
     else:
         gate = w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
-    return gate.masked_fill(eye, 1.0) if keep_own_stream else gate
+    if keep_own_stream and mode != "greedy":
+        gate = gate.masked_fill(eye, 1.0)
+    return torch.lerp(gate, torch.ones_like(gate), dropped_stream_weight)
 
 
 def gated_advantage(pairwise_advantage: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
@@ -139,6 +145,12 @@ class PRDLoss(CreditAssignmentLoss):
             (``g_ii = 1``) whatever its self-attention. The paper gates it like any other
             stream; an agent that attention ignores then gets no gradient at all. Defaults to
             ``False`` (the paper).
+        dropped_stream_weight (float): β in ``[0, 1]``, schedulable: streams outside the
+            relevant set keep weight β in agent i's advantage (:func:`credit_gate`). A sparse
+            normaliser gives exact zeros from the first update, so ε = 0 no longer keeps every
+            stream while the critic learns, as the paper's ε warm-up did with a softmax;
+            moving β from 1 to 0 (``LinearSchedule(loss, "dropped_stream_weight", start=1,
+            end=0, ...)``) restores that warm-up. Defaults to 0 (the paper's hard gate).
         team_reward (bool): replace every reward stream by the sum of all agents' rewards.
         clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
             float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
@@ -160,6 +172,7 @@ class PRDLoss(CreditAssignmentLoss):
 
     Output keys: ``loss_objective``, ``loss_critic``, ``loss_entropy`` and diagnostics
     ``entropy``, ``explained_variance`` (of :math:`V_{ij}`), ``relevance_threshold``,
+    ``dropped_stream_weight``,
     ``relevant_set_size`` (mean :math:`\sum_j g_{ij}`), ``value_out_of_range`` (see
     :meth:`value_out_of_range`), plus ``clip_fraction`` with clipping.
 
@@ -206,7 +219,7 @@ class PRDLoss(CreditAssignmentLoss):
     tensor_keys: _AcceptedKeys
     default_value_estimator = "pairwise_gae"
     SUPPORTED_VALUE_ESTIMATORS = ("pairwise_gae",)
-    _schedulable_buffers = frozenset({"relevance_threshold"})
+    _schedulable_buffers = frozenset({"relevance_threshold", "dropped_stream_weight"})
 
     def __init__(
         self,
@@ -216,6 +229,7 @@ class PRDLoss(CreditAssignmentLoss):
         mode: str = "prd",
         relevance_threshold: float = 0.01,
         keep_own_stream: bool = False,
+        dropped_stream_weight: float = 0.0,
         team_reward: bool = False,
         clip_epsilon: float | None = None,
         entropy_coeff: float = 1e-3,
@@ -232,6 +246,10 @@ class PRDLoss(CreditAssignmentLoss):
             raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
         if relevance_threshold < 0:
             raise ValueError(f"relevance_threshold must be >= 0, got {relevance_threshold}")
+        if not 0 <= dropped_stream_weight <= 1:
+            raise ValueError(
+                f"dropped_stream_weight must be in [0, 1], got {dropped_stream_weight}"
+            )
         if clip_epsilon is not None and not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be None or > 0, got {clip_epsilon}")
         super().__init__(
@@ -250,12 +268,15 @@ class PRDLoss(CreditAssignmentLoss):
         self.team_reward = team_reward
         self.clip_epsilon = clip_epsilon
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
+        self.register_coeff_buffer("dropped_stream_weight", float(dropped_stream_weight))
 
     def _extra_in_keys(self) -> list[NestedKey]:
         return [self.tensor_keys.sample_log_prob] if self.clip_epsilon is not None else []
 
     def _diagnostic_keys(self) -> list[str]:
-        keys = ["relevance_threshold", "relevant_set_size", "value_out_of_range"]
+        keys = [
+            "relevance_threshold", "dropped_stream_weight", "relevant_set_size", "value_out_of_range"
+        ]
         return keys + (["clip_fraction"] if self.clip_epsilon is not None else [])
 
     @property
@@ -272,6 +293,7 @@ class PRDLoss(CreditAssignmentLoss):
             mode=self.mode,
             threshold=self.relevance_threshold,
             keep_own_stream=self.keep_own_stream,
+            dropped_stream_weight=self.dropped_stream_weight,
         )
 
     def agent_advantage(
@@ -395,6 +417,7 @@ class PRDLoss(CreditAssignmentLoss):
         return advantage, loss_critic, {
             "explained_variance": ev,
             "relevance_threshold": self.relevance_threshold.detach().clone(),
+            "dropped_stream_weight": self.dropped_stream_weight.detach().clone(),
             "relevant_set_size": gate.sum(-1).mean(),
             "value_out_of_range": self.value_out_of_range(value, target),
         }

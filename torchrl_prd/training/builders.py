@@ -26,6 +26,7 @@ __all__ = [
     "make_loss",
     "make_ppo_critic",
     "make_threshold_schedule",
+    "make_warmup_schedule",
     "make_target_updater",
     "make_collector",
     "critic_minibatches",
@@ -225,6 +226,18 @@ def make_threshold_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule
     scale = 1.0 / loss.n_agents if schedule.per_agent else 1.0
     return LinearSchedule(
         loss, start=schedule.start * scale, end=schedule.end * scale, num_steps=schedule.episodes
+    )
+
+
+def make_warmup_schedule(cfg: DictConfig, loss: LossModule) -> LinearSchedule | None:
+    """PRD's Shared-AC warm-up: the streams outside the relevant sets keep a weight that falls
+    from 1 to 0 over ``algorithm.shared_warmup_episodes`` episodes; ``None`` for 0 or a
+    non-PRD loss."""
+    if not isinstance(loss, PRDLoss) or cfg.algorithm.shared_warmup_episodes == 0:
+        return None
+    return LinearSchedule(
+        loss, "dropped_stream_weight", start=1.0, end=0.0,
+        num_steps=cfg.algorithm.shared_warmup_episodes,
     )
 
 

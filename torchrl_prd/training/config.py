@@ -139,6 +139,7 @@ ADDED_SINCE = {
     "optim.precision": "fp32",
     "algorithm.keep_own_stream": False,
     "algorithm.relevance_threshold.per_agent": False,
+    "algorithm.shared_warmup_episodes": 0,
 }
 # sections added since: a run saved before never used them, any value rebuilds it
 SECTIONS_ADDED_SINCE = {"model.ppo_critic": {"num_cells": [128, 128]}}
@@ -284,6 +285,7 @@ def validate_config(cfg: DictConfig) -> DictConfig:
         for name in ("start", "end"):
             _in_unit_interval(cfg, f"algorithm.relevance_threshold.{name}")
         _positive_int(cfg, "algorithm.relevance_threshold.episodes", minimum=0)
+        _positive_int(cfg, "algorithm.shared_warmup_episodes", minimum=0)
         if algo.clip_epsilon is not None and not 0 < algo.clip_epsilon < 1:
             raise ConfigError(f"algorithm.clip_epsilon={algo.clip_epsilon} must be in (0, 1)")
         _in_unit_interval(cfg, "algorithm.gae_lambda")

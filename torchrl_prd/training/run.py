@@ -27,6 +27,7 @@ from torchrl_prd.training.builders import (
     make_target_updater,
     make_task_env,
     make_threshold_schedule,
+    make_warmup_schedule,
 )
 from torchrl_prd.training.checkpoint import (
     CheckpointError,
@@ -60,6 +61,8 @@ class TrainingRun:
             PRD with ``target_update_tau``) target critic.
         actor_optim, critic_optim (torch.optim.Optimizer): Adam on each network.
         threshold (LinearSchedule or None): PRD's ε schedule, stepped per episode.
+        warmup (LinearSchedule or None): PRD's Shared-AC warm-up (``dropped_stream_weight``
+            from 1 to 0), stepped per episode; ``None`` without one.
         target_updater (SoftUpdate or None): Moves the target critic after every critic step.
         collector: Batches of whole episodes (``None`` when built without one).
         iteration, frames, episodes (int): Progress; 0 for a new run.
@@ -74,6 +77,7 @@ class TrainingRun:
     critic_optim: torch.optim.Optimizer
     threshold: LinearSchedule | None
     target_updater: SoftUpdate | None
+    warmup: LinearSchedule | None = None
     collector: Any = None
     iteration: int = 0
     frames: int = 0
@@ -96,7 +100,7 @@ class TrainingRun:
             max_grad_norm=cfg.optim.max_grad_norm, epochs=cfg.algorithm.epochs,
             minibatches=cfg.algorithm.get("minibatches", 1),  # PPO's option (MAPPO, IPPO)
             critic_minibatches=critic_minibatches(cfg),
-            target_updater=self.target_updater, threshold=self.threshold,
+            target_updater=self.target_updater, threshold=self.threshold, warmup=self.warmup,
             precision=cfg.optim.precision,
         )
 
@@ -108,6 +112,7 @@ class TrainingRun:
             "actor_optim": self.actor_optim.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
             "threshold": None if self.threshold is None else self.threshold.state_dict(),
+            "warmup": None if self.warmup is None else self.warmup.state_dict(),
             "iteration": self.iteration,
             "frames": self.frames,
             "episodes": self.episodes,
@@ -126,8 +131,10 @@ class TrainingRun:
         for name in ("actor_optim", "critic_optim"):
             if name in state:
                 getattr(self, name).load_state_dict(state[name])
-        if self.threshold is not None and state.get("threshold") is not None:
-            self.threshold.load_state_dict(state["threshold"])
+        for name in ("threshold", "warmup"):
+            schedule = getattr(self, name)
+            if schedule is not None and state.get(name) is not None:
+                schedule.load_state_dict(state[name])
         self.iteration = int(state["iteration"])
         self.frames = int(state.get("frames", 0))
         self.episodes = int(state.get("episodes", 0))
@@ -160,6 +167,7 @@ def build(cfg: DictConfig, *, collector: bool = True) -> TrainingRun:
         actor_optim=actor_optim,
         critic_optim=critic_optim,
         threshold=make_threshold_schedule(cfg, loss),
+        warmup=make_warmup_schedule(cfg, loss),
         target_updater=make_target_updater(cfg, loss),
         collector=make_collector(
             cfg, actor, iterations=cfg.collector.iterations, seed=cfg.seed

@@ -103,6 +103,7 @@ class PRDAlgorithmConfig(AlgorithmConfig):
     gae_lambda: float  # λ of the pairwise GAE advantages
     clip_epsilon: Optional[float]
     relevance_threshold: ThresholdScheduleConfig
+    shared_warmup_episodes: int  # dropped streams keep a weight 1 -> 0 over these episodes
 
 
 @dataclass

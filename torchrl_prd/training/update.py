@@ -181,6 +181,7 @@ def update(
     critic_minibatches: int = 0,
     target_updater=None,
     threshold=None,
+    warmup=None,
     precision: str = "fp32",
 ) -> TensorDictBase:
     """The training update for one collected batch: :func:`optimise`, :func:`fit_critic`, then
@@ -189,7 +190,8 @@ def update(
     The joint step's terms are returned (the actor's view of the batch); with critic
     minibatches, ``critic_loss_last`` and ``critic_explained_variance_last`` add the last
     critic-only step's fit. A target network (COMA's, or PRD's with a target critic) moves
-    after every critic step and the ε schedule advances by the number of episodes that ended
+    after every critic step, and the ε schedule (``threshold``) and the Shared-AC warm-up
+    (``warmup``, PRD's ``dropped_stream_weight``) advance by the number of episodes that ended
     in ``data`` (the paper schedules ε over episodes). ``precision`` (``"fp32"`` or ``"bf16"``)
     is the networks' arithmetic in every step.
     """
@@ -207,6 +209,8 @@ def update(
         terms.set("critic_loss_last", critic_terms["loss_critic"])
         if "explained_variance" in critic_terms.keys():
             terms.set("critic_explained_variance_last", critic_terms["explained_variance"])
-    if threshold is not None:
-        threshold.step(int(data["next", "done"].sum()))
+    episodes = int(data["next", "done"].sum())
+    for schedule in (threshold, warmup):
+        if schedule is not None:
+            schedule.step(episodes)
     return terms
