@@ -329,6 +329,7 @@ def test_defaults_are_the_measured_critic_entmax_with_a_null_slot():
     critic = PRDCritic(M, OBS, A)
     net = critic.module
     assert net.normalizer == "entmax15" and net.null_key is not None
+    assert net.null_floor == 1e-3  # the live null
     td = critic(critic_input((6,)))
     _, null = net._attention(net.state_embed(td["agents", "observation"]))
     torch.testing.assert_close(td["agents", "attention_weight"].sum(-2) + null[..., 0, :],

@@ -59,7 +59,7 @@ normalised in float32 and everything after attention, where ``u_i^act`` must can
 i, runs in float32: ``pairwise_value`` and ``attention_weight`` are float32, the cancellation
 holds to float32 rounding, and the parameters stay float32.
 
-The defaults (1.5-entmax with the null slot, layer-normalised keys and queries, centred
+The defaults (1.5-entmax with a live null slot, layer-normalised keys and queries, centred
 queries) are the measured winners of ``docs/results.md``; ``normalizer="softmax",
 null_attention=False, qk_norm=False, center_queries=False`` is the paper's critic.
 """
