@@ -274,7 +274,8 @@ def profile_update(run: TrainingRun, data, influence) -> None:
     total = terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]
     _, parts["backward"] = timed(total.backward)
     _, parts["clip + optimiser steps"] = timed(
-        lambda: [clipped_step(o, cfg.optim.max_grad_norm) for o in (run.actor_optim, run.critic_optim)]
+        lambda: [clipped_step(o, cfg.optim.max_grad_norm)
+                 for o in (run.actor_optim, run.critic_optim)]
     )
     for optim in (run.actor_optim, run.critic_optim):
         optim.zero_grad(set_to_none=True)

@@ -229,7 +229,8 @@ def test_a_null_far_ahead_takes_columns_for_good_unless_it_is_live(normalizer):
         out = critic(td.clone())
         out["agents", "pairwise_value"].square().sum().backward()
         weight = out["agents", "attention_weight"]
-        score_grad = critic.module.query.weight.grad.abs().sum() + critic.module.key.weight.grad.abs().sum()
+        net = critic.module
+        score_grad = net.query.weight.grad.abs().sum() + net.key.weight.grad.abs().sum()
         if floor == 0:
             assert (weight == 0).all() and score_grad == 0
         else:

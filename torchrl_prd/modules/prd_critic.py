@@ -329,9 +329,9 @@ def _null_margin(normalizer: str, floor: float) -> float | None:
     """The lead over the best agent's score at which the null leaves that agent ``floor``.
 
     For two scores a gap ``m`` apart, 1.5-entmax ``[x/2 − τ]²`` gives the lower one
-    ``floor`` at ``m = 2(√(1 − floor) − √floor)`` and sparsemax ``[x − τ]`` at ``m = 1 − 2 floor``;
-    beyond those gaps (2 and 1 at ``floor = 0``) it gets an exact zero. The softmax has no
-    such gap (``None``), nor does a zero floor (the uncapped null).
+    ``floor`` at ``m = 2(√(1 − floor) − √floor)`` and sparsemax ``[x − τ]`` at
+    ``m = 1 − 2 floor``; beyond those gaps (2 and 1 at ``floor = 0``) it gets an exact zero.
+    The softmax has no such gap (``None``), nor does a zero floor (the uncapped null).
     """
     if normalizer == "softmax" or floor == 0:
         return None

@@ -274,9 +274,8 @@ class PRDLoss(CreditAssignmentLoss):
         return [self.tensor_keys.sample_log_prob] if self.clip_epsilon is not None else []
 
     def _diagnostic_keys(self) -> list[str]:
-        keys = [
-            "relevance_threshold", "dropped_stream_weight", "relevant_set_size", "value_out_of_range"
-        ]
+        keys = ["relevance_threshold", "dropped_stream_weight", "relevant_set_size",
+                "value_out_of_range"]
         return keys + (["clip_fraction"] if self.clip_epsilon is not None else [])
 
     @property
