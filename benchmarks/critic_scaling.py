@@ -29,10 +29,9 @@ import time
 import torch
 
 from torchrl_prd import PRDCritic
+from torchrl_prd.training.precision import autocast, PRECISIONS
 
 OBS_DIM, N_ACTIONS, T = 8, 5, 50
-#: row label -> autocast dtype (None: plain float32)
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 DEFAULT_THREADS = torch.get_num_threads()
 
 
@@ -110,8 +109,7 @@ def _reset_peak_rss() -> None:
 
 def _forward(impl: str, net, obs, action, probs, precision: str) -> torch.Tensor:
     """``V`` ``[T, M, M, 1]`` of PRDCritic (``"prd"``) or the naive form, in ``precision``."""
-    dtype = PRECISIONS[precision]
-    with torch.autocast("cpu", dtype or torch.bfloat16, enabled=dtype is not None):
+    with autocast(precision):
         if impl == "prd":
             return net(obs, action, probs)[0]
         return naive_forward(net, obs, action, probs)
