@@ -5,7 +5,7 @@ import pytest
 import torch
 from conftest import make_actor, make_batch, PerAgentLogits, stub_critic
 
-from torchrl_prd import PRDLoss
+from torchrl_prd import LinearSchedule, PRDLoss
 from torchrl_prd.analysis import policy_gradient_variance
 from torchrl_prd.objectives import credit_gate
 
@@ -51,8 +51,6 @@ def test_dropped_stream_weight_blends_every_gate_toward_shared_ac(mode):
 
 
 def test_the_warm_up_is_a_schedulable_buffer_of_the_loss():
-    from torchrl_prd import LinearSchedule
-
     loss = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), mode="prd")
     loss.make_value_estimator(gamma=0.9, lmbda=0.7, critic_lmbda=0.5)
     schedule = LinearSchedule(loss, "dropped_stream_weight", start=1.0, end=0.0, num_steps=4)

@@ -132,22 +132,7 @@ def entmax15_threshold(
     of ``r = [x − τ_prev]_+`` (shifted sums are better conditioned than raw ones). Slices whose
     support has not settled after ``max_iter`` steps are solved by sorting.
     """
-    tau = torch.full_like(x.narrow(dim, 0, 1), -1.0)  # S_0 = {x > -1} holds the support
-    count = None
-    for _ in range(max_iter):
-        r = (x - tau).clamp_min_(0)
-        new_count = r.sign().sum(dim, keepdim=True)  # |S|
-        settled = count is not None and torch.equal(new_count, count)
-        count = new_count
-        mean = r.sum(dim, keepdim=True) / count  # mean_S (x − τ_prev)
-        var = r.square().sum(dim, keepdim=True) / count - mean.square()
-        tau = tau + mean - (1.0 / count - var).clamp_min(0).sqrt()
-        if settled:
-            # every slice at a fixed point S = {x > τ(S)}; τ(S) recomputed from this step's
-            # r, the closest to [x − τ]_+ (var_S of values near 1 would lose digits)
-            return tau, (x - tau).clamp_min_(0)
-    tau = _solve_unsettled(x, tau, count, dim, _sorted_entmax15_threshold)
-    return tau, (x - tau).clamp_min_(0)
+    return _support_iteration(x, dim, max_iter, _entmax15_step, _sorted_entmax15_threshold)
 
 
 def sparsemax_threshold(
@@ -160,18 +145,38 @@ def sparsemax_threshold(
     ``τ(S) = (Σ_S z − 1) / |S|``, from the superset ``{z > -1}``: τ increases monotonically to
     the exact threshold. Slices not settled after ``max_iter`` steps are solved by sorting.
     """
-    tau = torch.full_like(z.narrow(dim, 0, 1), -1.0)
+    return _support_iteration(z, dim, max_iter, _sparsemax_step, _sorted_sparsemax_threshold)
+
+
+def _entmax15_step(tau, r, count, dim):
+    """τ(S) from ``τ_prev``, ``r = [x − τ_prev]_+`` and ``|S|``."""
+    mean = r.sum(dim, keepdim=True) / count  # mean_S (x − τ_prev)
+    var = r.square().sum(dim, keepdim=True) / count - mean.square()
+    return tau + mean - (1.0 / count - var).clamp_min(0).sqrt()
+
+
+def _sparsemax_step(tau, r, count, dim):
+    """τ(S) from ``τ_prev``, ``r = [z − τ_prev]_+`` and ``|S|``."""
+    return tau + (r.sum(dim, keepdim=True) - 1.0) / count
+
+
+def _support_iteration(x, dim, max_iter, step, sorted_threshold):
+    """``S ← {x > τ(S)}`` from the superset ``{x > -1}`` until ``|S|`` stops changing in every
+    slice, then ``(τ, [x − τ]_+)``; unsettled slices fall back to ``sorted_threshold``."""
+    tau = torch.full_like(x.narrow(dim, 0, 1), -1.0)  # S_0 = {x > -1} holds the support
     count = None
     for _ in range(max_iter):
-        r = (z - tau).clamp_min_(0)
-        new_count = r.sign().sum(dim, keepdim=True)
+        r = (x - tau).clamp_min_(0)
+        new_count = r.sign().sum(dim, keepdim=True)  # |S|
         settled = count is not None and torch.equal(new_count, count)
         count = new_count
-        tau = tau + (r.sum(dim, keepdim=True) - 1.0) / count
-        if settled:  # as for entmax15: the last step, from Σ r ≈ 1, is the best conditioned
-            return tau, (z - tau).clamp_min_(0)
-    tau = _solve_unsettled(z, tau, count, dim, _sorted_sparsemax_threshold)
-    return tau, (z - tau).clamp_min_(0)
+        tau = step(tau, r, count, dim)
+        if settled:
+            # every slice at a fixed point S = {x > τ(S)}; τ(S) recomputed from this step's
+            # r, the closest to [x − τ]_+ (sums of values near 1 would lose digits)
+            return tau, (x - tau).clamp_min_(0)
+    tau = _solve_unsettled(x, tau, count, dim, sorted_threshold)
+    return tau, (x - tau).clamp_min_(0)
 
 
 def _solve_unsettled(x, tau, count, dim, sorted_threshold):
