@@ -15,6 +15,7 @@ from torchrl_prd.training import (
     upgrade_config,
     validate_config,
 )
+from torchrl_prd.training.config import _pop, ADDED_SINCE
 
 # .hydra/config.yaml of a COMA run saved by the layout before this one (γ and the
 # coefficients in a `loss` section; COMA carrying PRD-AC's options)
@@ -115,6 +116,28 @@ def test_checkpoints_and_runs_of_earlier_versions_restore(layout, tmp_path):
     assert type(restored.loss) is type(trained.loss)
     for key, value in trained.loss.state_dict().items():
         assert torch.equal(restored.loss.state_dict()[key], value), key
+
+
+def test_a_run_saved_in_todays_layout_before_an_option_existed_restores(tmp_path):
+    """A run saved before the last options were added: same layout, fewer keys."""
+    saved = OmegaConf.to_container(tiny_config())
+    for key in ("model.prd_critic.null_floor", "algorithm.shared_warmup_episodes"):
+        assert _pop(saved, key) is not None
+    saved = OmegaConf.create(saved)
+    run_dir = tmp_path / "run"
+    (run_dir / ".hydra").mkdir(parents=True)
+    OmegaConf.save(saved, run_dir / ".hydra" / "config.yaml")
+    trained = build(upgrade_config(saved, saved=True))
+    (run_dir / "checkpoints").mkdir()
+    torch.save(trained.state_dict(), run_dir / "checkpoints" / "last.pt")
+
+    restored = restore(run_dir)
+    assert restored.cfg.model.prd_critic.null_floor == ADDED_SINCE["model.prd_critic.null_floor"]
+    assert restored.cfg.algorithm.shared_warmup_episodes == 0
+    assert Run.load(run_dir).config.model.prd_critic.null_floor == 0.0
+    # a config written today must still name what it lacks
+    with pytest.raises(ConfigError, match="missing option.*null_floor"):
+        validate_config(saved)
 
 
 @pytest.mark.parametrize(

@@ -311,7 +311,7 @@ def checkpoint_gradient_variance(
     config = run_dir / RUN_CONFIG
     if not config.is_file():
         raise FileNotFoundError(f"{str(run_dir)!r} is not a training run: no {config}")
-    cfg = upgrade_config(OmegaConf.load(config))
+    cfg = upgrade_config(OmegaConf.load(config), saved=True)
     if cfg.algorithm.loss != "prd":
         raise ValueError(
             f"the run trained algorithm.loss={cfg.algorithm.loss!r}; the gradient variance "

@@ -80,7 +80,7 @@ class Run:
         path = Path(path)
         if not (path / CONFIG_FILE).is_file():
             raise FileNotFoundError(f"{path} is not a run directory: no {CONFIG_FILE} in it")
-        cfg = upgrade_config(OmegaConf.load(path / CONFIG_FILE))
+        cfg = upgrade_config(OmegaConf.load(path / CONFIG_FILE), saved=True)
         return cls(
             path, str(cfg.task.name), _size(cfg.task.n_agents), str(cfg.algorithm.name),
             int(cfg.seed), cfg,

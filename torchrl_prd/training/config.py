@@ -179,7 +179,7 @@ def _set(tree: dict, key: str, value: Any) -> None:
     tree[leaf] = value
 
 
-def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
+def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False, saved: bool = False) -> DictConfig:
     """``cfg`` in today's layout; a config saved by an earlier version keeps its meaning.
 
     Keys of earlier layouts move to their new names (:data:`MOVED`; the first layout's one
@@ -206,10 +206,10 @@ def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False) -> DictConfig:
     if tree.get("loss") == {}:
         del tree["loss"]
     algorithm = tree.get("algorithm")
-    if legacy:
-        if isinstance(algorithm, dict) and algorithm.get("loss") in ("coma", "coma_indiv"):
-            for key in PRD_ONLY_KEYS:
-                _pop(tree, key)
+    if legacy and isinstance(algorithm, dict) and algorithm.get("loss") in ("coma", "coma_indiv"):
+        for key in PRD_ONLY_KEYS:
+            _pop(tree, key)
+    if legacy or saved:
         for key, value in ADDED_SINCE.items():
             parent = key.rpartition(".")[0]
             if key in PRD_ONLY_KEYS and (algorithm or {}).get("loss") != "prd":

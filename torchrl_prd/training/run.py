@@ -180,13 +180,13 @@ def stored_config(checkpoint: str | Path, state: dict[str, Any] | None = None) -
     its run directory's ``.hydra/config.yaml``."""
     state = load_checkpoint(checkpoint) if state is None else state
     if state.get("config"):
-        return upgrade_config(OmegaConf.create(state["config"]))
+        return upgrade_config(OmegaConf.create(state["config"]), saved=True)
     run_dir = run_dir_of(checkpoint)
     if run_dir is None:
         raise FileNotFoundError(
             f"{checkpoint} stores no config and lies in no run directory (no {RUN_CONFIG} above it)"
         )
-    return upgrade_config(OmegaConf.load(run_dir / RUN_CONFIG))
+    return upgrade_config(OmegaConf.load(run_dir / RUN_CONFIG), saved=True)
 
 
 def restore(
