@@ -182,6 +182,17 @@ def test_set_keys_and_group_renames(mlp_actor):
         loss(make_batch((2, 5), M, OBS, A, group=group))
 
 
+def test_a_loss_saved_before_the_warmup_weight_existed_loads_with_the_hard_gate():
+    state = build_loss(dropped_stream_weight=0.3).state_dict()
+    del state["dropped_stream_weight"]
+    loss = build_loss(dropped_stream_weight=0.7)
+    loss.load_state_dict(state)
+    assert loss.dropped_stream_weight.item() == 0.0
+    with pytest.raises(RuntimeError, match="relevance_threshold"):  # others are still required
+        del state["relevance_threshold"]
+        loss.load_state_dict(state)
+
+
 def test_ppo_clip_matches_plain_gradient_at_ratio_one_and_clips_away():
     loss = build_loss("shared", clip_epsilon=0.2)
     plain = build_loss("shared")

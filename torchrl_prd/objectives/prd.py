@@ -220,6 +220,8 @@ class PRDLoss(CreditAssignmentLoss):
     default_value_estimator = "pairwise_gae"
     SUPPORTED_VALUE_ESTIMATORS = ("pairwise_gae",)
     _schedulable_buffers = frozenset({"relevance_threshold", "dropped_stream_weight"})
+    # buffers added after losses were saved without them, with the value those losses had
+    _buffers_added_since = {"dropped_stream_weight": 0.0}
 
     def __init__(
         self,
@@ -269,6 +271,13 @@ class PRDLoss(CreditAssignmentLoss):
         self.clip_epsilon = clip_epsilon
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
         self.register_coeff_buffer("dropped_stream_weight", float(dropped_stream_weight))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a loss saved before a buffer existed trained with its old value (β = 0: the hard gate)
+        for name, value in self._buffers_added_since.items():
+            if prefix + name not in state_dict:
+                state_dict[prefix + name] = torch.tensor(value)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _extra_in_keys(self) -> list[NestedKey]:
         return [self.tensor_keys.sample_log_prob] if self.clip_epsilon is not None else []
