@@ -341,8 +341,13 @@ def naive_attention_recovery(weight, influence):
             else:
                 uninfluenced.append(w[:, j].sum().item())
     mean = lambda xs: sum(xs) / len(xs) if xs else math.nan  # noqa: E731
+    pairs = [(w[i, j].item(), bool(influence[i, j]))
+             for w in weight.reshape(-1, *weight.shape[-2:])
+             for i in range(w.shape[-2]) for j in range(w.shape[-1])]
+    wins = [float(p > n) + 0.5 * float(p == n)
+            for p, p_in in pairs if p_in for n, n_in in pairs if not n_in]
     return {"influencer_mass": mean(mass), "top1_accuracy": mean(hits),
-            "uninfluenced_mass": mean(uninfluenced)}
+            "uninfluenced_mass": mean(uninfluenced), "influence_auc": mean(wins)}
 
 
 def test_attention_recovery_matches_a_loop():
@@ -350,6 +355,7 @@ def test_attention_recovery_matches_a_loop():
     # column 2 has no influencer; columns sum to less than 1 (a null slot took the rest)
     influence = torch.tensor([[1, 0, 0, 1], [1, 1, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]]).bool()
     weight = torch.softmax(torch.randn(5, 2, 5, 4, generator=g), -2)[..., :4, :]
+    weight[0, 0, 1:3] = 0.0  # exact zeros, as entmax gives: ties across both classes
     out = attention_recovery(weight, influence)
     expected = naive_attention_recovery(weight, influence)
     assert out.keys() == expected.keys()
@@ -366,7 +372,12 @@ def test_attention_recovery_on_hand_built_attention():
     assert out["influencer_mass"] == pytest.approx((0.8 + 0.2) / 2)
     assert out["top1_accuracy"] == pytest.approx(0.5)
     assert out["uninfluenced_mass"] == pytest.approx(0.5)
+    # influencers' weights 0.3 0.5 0.2 against 0 0.1 0.1 0.2 0.8 0.3: 4.5 + 5 + 3.5 wins of 18
+    assert out["influence_auc"] == pytest.approx(13 / 18)
     every = attention_recovery(weight, torch.ones(3, 3, dtype=torch.bool))
-    assert math.isnan(every["uninfluenced_mass"])
+    assert math.isnan(every["uninfluenced_mass"]) and math.isnan(every["influence_auc"])
+    separated = attention_recovery(influence.float(), influence)
+    assert separated["influence_auc"] == 1.0
+    assert attention_recovery(1.0 - influence.float(), influence)["influence_auc"] == 0.0
     with pytest.raises(ValueError, match=r"\[M, M\]"):
         attention_recovery(weight, torch.ones(4, 4))

@@ -86,6 +86,12 @@ def attention_recovery(weight: torch.Tensor, influence: torch.Tensor) -> dict[st
     the attention they still put on agents, ``Σ_i w_ij``: always 1 for a softmax over agents,
     below 1 only for a critic that can attend to nobody (a null slot). Means over samples and
     streams; an empty set of streams gives ``nan``.
+
+    Over all pairs, ``influence_auc`` is the chance that an influencing pair ``(i, j)`` gets
+    more weight than a pair without influence (ties count half; samples pooled, as the
+    relevant sets pool them). 1 means some ε separates the two exactly, so precision or
+    recall below 1 is then the threshold's doing, not the critic's; 0.5 is chance. ``nan``
+    when every pair, or none, is an influence.
     """
     if weight.shape[-2:] != influence.shape[-2:] or weight.shape[-1] != weight.shape[-2]:
         raise ValueError(
@@ -105,7 +111,21 @@ def attention_recovery(weight: torch.Tensor, influence: torch.Tensor) -> dict[st
         "influencer_mass": mean_over(mass, influenced),
         "top1_accuracy": mean_over(hit, influenced),
         "uninfluenced_mass": mean_over(weight.sum(-2), ~influenced),
+        "influence_auc": _ranking_auc(weight.flatten(), influence.flatten()),
     }
+
+
+def _ranking_auc(score: torch.Tensor, positive: torch.Tensor) -> float:
+    """Mann–Whitney AUC of ``score`` for the ``positive`` samples, ties at half (sparse
+    attention ties many pairs at exactly 0)."""
+    negative = score[~positive].sort().values
+    score = score[positive]
+    if score.numel() == 0 or negative.numel() == 0:
+        return float("nan")
+    below = torch.searchsorted(negative, score, side="left")  # negatives strictly below
+    not_above = torch.searchsorted(negative, score, side="right")
+    wins = (below + not_above).sum().item() / 2
+    return wins / (score.numel() * negative.numel())
 
 
 def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> dict[str, float]:
