@@ -86,6 +86,7 @@ def test_first_layout_reads_with_the_options_it_trained_without():
     assert cfg.optim.critic_minibatch_episodes == 0  # one critic step per batch back then
     assert cfg.algorithm.keep_own_stream is False
     assert cfg.algorithm.relevance_threshold.per_agent is False
+    assert cfg.algorithm.relevance_threshold.relative == 0.0
     assert cfg.algorithm.shared_warmup_episodes == 0
 
 
@@ -156,6 +157,8 @@ def test_a_run_saved_in_todays_layout_before_an_option_existed_restores(tmp_path
          "model.prd_critic.normalizer='softmaxx' must be one of ['softmax', 'entmax15'"),
         (["model.prd_critic.null_floor=0.5"],
          "model.prd_critic.null_floor=0.5 must be in [0, 0.5)"),
+        (["algorithm.relevance_threshold.relative=1.5"],
+         "algorithm.relevance_threshold.relative=1.5 must lie in [0, 1]"),
         (["algorithm=coma", "algorithm.target_update_tau=null"],
          "algorithm.target_update_tau must be set for algorithm.loss=coma"),
     ],

@@ -7,7 +7,7 @@ from conftest import make_actor, make_batch, PerAgentLogits, stub_critic
 
 from torchrl_prd import LinearSchedule, PRDLoss
 from torchrl_prd.analysis import policy_gradient_variance
-from torchrl_prd.objectives import credit_gate
+from torchrl_prd.objectives import credit_gate, relevant_pairs
 
 M, A = 3, 5
 # asymmetric, columns sum to 1: w[0, 1] and w[2, 0] fall below ε = 0.01
@@ -72,6 +72,49 @@ def test_the_loss_gates_with_the_function():
                    keep_own_stream=True)
     expected = credit_gate(W, mode="prd_soft", threshold=0.01, keep_own_stream=True)
     assert torch.equal(loss.credit_gate(W), expected)
+
+
+def naive_relevant_pairs(weight, eps, rho):
+    """j ∈ R_i by one loop over the leading index, pairs and column entries."""
+    flat = weight.reshape(-1, M, M)
+    out = torch.zeros_like(flat, dtype=torch.bool)
+    for b, w in enumerate(flat):
+        for i in range(M):
+            for j in range(M):
+                strongest = max(w[k, j].item() for k in range(M))
+                out[b, i, j] = w[i, j].item() > eps and w[i, j].item() >= rho * strongest
+    return out.reshape(weight.shape)
+
+
+def test_relative_threshold_keeps_what_is_near_the_stream_s_strongest_weight():
+    g = torch.Generator().manual_seed(0)
+    weight = torch.softmax(3 * torch.randn(4, 2, M, M, generator=g), -2)
+    for eps, rho in ((0.01, 0.0), (0.01, 0.2), (0.0, 0.5), (0.3, 0.9)):
+        expected = naive_relevant_pairs(weight, eps, rho)
+        assert torch.equal(relevant_pairs(weight, eps, rho), expected), (eps, rho)
+        gate = credit_gate(weight, mode="prd", threshold=eps, relative_threshold=rho)
+        assert torch.equal(gate, expected.float())
+    assert torch.equal(relevant_pairs(weight, 0.01), weight > 0.01)  # ρ = 0: the paper
+    # on W: column 2 (0.60, 0.395, 0.005) keeps agent 1 at ρ = 0.6 (0.395 ≥ 0.36), not at 0.7
+    assert relevant_pairs(W, 0.01, 0.6)[1, 2] and not relevant_pairs(W, 0.01, 0.7)[1, 2]
+    # the other modes do not read ρ
+    for mode in ("prd_soft", "shared", "greedy"):
+        gate = credit_gate(W, mode=mode, relative_threshold=0.9)
+        assert torch.equal(gate, credit_gate(W, mode=mode))
+
+
+def test_the_loss_uses_its_relative_threshold_for_the_gate_and_the_sets():
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), relative_threshold=0.6)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.7, critic_lmbda=0.5)
+    expected = relevant_pairs(W, 0.01, 0.6)
+    assert not torch.equal(expected, W > 0.01)  # the rule drops something here
+    assert torch.equal(loss.credit_gate(W), expected.float())
+    batch = make_batch((2, 4), M, 4, A)
+    assert torch.equal(loss.relevant_set(batch), expected.expand(2, 4, M, M))
+    out = loss(batch)
+    assert float(out["relevant_set_size"]) == pytest.approx(expected.float().sum(-1).mean().item())
+    with pytest.raises(ValueError, match=r"relative_threshold must be in \[0, 1\], got -0.1"):
+        PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), relative_threshold=-0.1)
 
 
 class ReadOnlyModeLoss(PRDLoss):

@@ -6,11 +6,13 @@ import torch
 from conftest import tiny_config
 from omegaconf import OmegaConf
 
+from torchrl_prd.objectives import relevant_pairs
 from torchrl_prd.training import (
     build,
     CheckpointError,
     ConfigError,
     find_checkpoint,
+    relevance_metrics,
     restore,
     TrainingRun,
 )
@@ -49,6 +51,22 @@ def test_shared_warm_up_falls_per_episode_and_resumes(tmp_path):
     restored = restore(run.save(tmp_path / "last.pt"))
     assert restored.warmup.step_count == 6 and float(restored.loss.dropped_stream_weight) == 0.5
     assert build(tiny_config()).warmup is None  # off by default (the paper's hard gate)
+
+
+def test_the_relative_threshold_reaches_the_loss_and_the_logged_sets(tmp_path):
+    run = build(tiny_config("algorithm.relevance_threshold.relative=0.95",
+                            "algorithm.relevance_threshold.start=0.01"))
+    assert run.loss.relative_threshold == 0.95
+    assert build(tiny_config()).loss.relative_threshold == 0.0  # the paper's rule by default
+    (data,) = collect(run, 1)
+    weight = run.loss.attention_weight(data)
+    expected = relevant_pairs(weight, 0.01, 0.95)
+    assert not torch.equal(expected, weight > 0.01)  # ρ drops pairs that ε keeps
+    M = weight.shape[-1]
+    logged = relevance_metrics(run.loss, data, torch.eye(M, dtype=torch.bool))
+    assert logged["train/relevance/set_size"] == pytest.approx(
+        expected.float().sum(-1).mean().item())
+    assert restore(run.save(tmp_path / "last.pt")).loss.relative_threshold == 0.95
 
 
 @pytest.mark.parametrize("algorithm", sorted(FAMILIES))

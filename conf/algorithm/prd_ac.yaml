@@ -12,4 +12,5 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   end: 0.01
   episodes: 15000
   per_agent: false      # true: start and end are fractions c of uniform attention, ε = c / M
+  relative: 0.0         # ρ > 0: j ∈ R_i also needs w_ij ≥ ρ · (stream j's largest weight)
 shared_warmup_episodes: 0  # N > 0: dropped streams keep a weight falling 1 -> 0 over N episodes

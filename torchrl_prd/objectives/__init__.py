@@ -10,7 +10,7 @@ from torchrl_prd.objectives.coma import COMAIndivLoss, COMALoss
 from torchrl_prd.objectives.coma_td_lambda import COMATDLambdaEstimator
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE
-from torchrl_prd.objectives.prd import credit_gate, PRD_MODES, PRDLoss
+from torchrl_prd.objectives.prd import credit_gate, PRD_MODES, PRDLoss, relevant_pairs
 from torchrl_prd.objectives.schedules import LinearSchedule
 
 __all__ = [
@@ -28,4 +28,5 @@ __all__ = [
     "action_space_of",
     "credit_gate",
     "expected_action",
+    "relevant_pairs",
 ]

@@ -23,10 +23,32 @@ from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.utils import explained_variance, get_checked
 
-__all__ = ["PRDLoss", "PRD_MODES", "credit_gate", "gated_advantage"]
+__all__ = ["PRDLoss", "PRD_MODES", "credit_gate", "gated_advantage", "relevant_pairs"]
 
 #: credit-assignment modes: which pairwise advantages ``Â_ij`` agent i's gradient keeps
 PRD_MODES = ("prd", "prd_soft", "shared", "greedy")
+
+
+def relevant_pairs(
+    attention_weight: torch.Tensor,
+    threshold: float | torch.Tensor = 0.01,
+    relative_threshold: float = 0.0,
+) -> torch.Tensor:
+    r"""PRD's relevant sets, bool ``[*B, M, M]``: ``[..., i, j]`` true iff :math:`j \in R_i`.
+
+    .. math::
+
+        j \in R_i \iff w_{ij} > \epsilon \ \text{and}\ w_{ij} \ge \rho \max_k w_{kj}
+
+    The paper's rule is ``ρ = 0`` (``relative_threshold``). ``ρ > 0`` also drops an agent
+    whose weight is a small share of stream j's strongest: a threshold that follows each
+    column's scale where one ε fits some columns and not others.
+    """
+    w = attention_weight.detach()
+    relevant = w > threshold
+    if relative_threshold > 0:
+        relevant &= w >= relative_threshold * w.amax(dim=-2, keepdim=True)
+    return relevant
 
 
 def credit_gate(
@@ -35,21 +57,24 @@ def credit_gate(
     threshold: float | torch.Tensor = 0.01,
     keep_own_stream: bool = False,
     dropped_stream_weight: float | torch.Tensor = 0.0,
+    relative_threshold: float = 0.0,
 ) -> torch.Tensor:
     r"""The gate :math:`g_{ij}` ``[*B, M, M]`` in :math:`A_i = \sum_j g_{ij} \hat A_{ij}`, detached.
 
     .. math::
 
         g_{ij} = \begin{cases}
-            \mathbb{1}[w_{ij} > \epsilon] & \text{"prd" (PRD-AC)} \\
+            \mathbb{1}[j \in R_i] & \text{"prd" (PRD-AC)} \\
             w_{ij} / \max_k w_{kj} & \text{"prd\_soft"} \\
             1 & \text{"shared" (Shared-AC)} \\
             \mathbb{1}[i = j] & \text{"greedy" (Greedy-AC)}
         \end{cases}
 
-    ``"prd_soft"`` rescales the attention per reward stream so that the most-attended agent
-    gets full credit: uniform attention gives Shared-AC, one-hot attention the hard relevant
-    set. A ``dropped_stream_weight`` β > 0 then blends the gate toward Shared-AC,
+    The relevant set :math:`R_i` is :func:`relevant_pairs`'s: the paper's
+    :math:`w_{ij} > \epsilon` unless ``relative_threshold`` is set. ``"prd_soft"`` rescales
+    the attention per reward stream so that the most-attended agent gets full credit: uniform
+    attention gives Shared-AC, one-hot attention the hard relevant set. A
+    ``dropped_stream_weight`` β > 0 then blends the gate toward Shared-AC,
     ``g_ij + β (1 − g_ij)``: the streams a mode drops keep weight β.
 
     Args:
@@ -60,6 +85,8 @@ def credit_gate(
             self-attention. Defaults to ``False`` (the paper).
         dropped_stream_weight (float or torch.Tensor): β in ``[0, 1]``, the weight left to
             the streams the gate drops (1: Shared-AC). Defaults to 0.
+        relative_threshold (float): ρ in ``[0, 1]`` of ``"prd"``'s relevant sets
+            (:func:`relevant_pairs`). Defaults to 0 (the paper).
     """
     if mode not in PRD_MODES:
         raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
@@ -70,7 +97,7 @@ def credit_gate(
     if mode == "greedy":
         gate = eye.to(w.dtype).expand_as(w)
     elif mode == "prd":
-        gate = (w > threshold).to(w.dtype)
+        gate = relevant_pairs(w, threshold, relative_threshold).to(w.dtype)
     else:
         gate = w / w.amax(dim=-2, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
     if keep_own_stream and mode != "greedy":
@@ -151,6 +178,9 @@ class PRDLoss(CreditAssignmentLoss):
             stream while the critic learns, as the paper's ε warm-up did with a softmax;
             moving β from 1 to 0 (``LinearSchedule(loss, "dropped_stream_weight", start=1,
             end=0, ...)``) restores that warm-up. Defaults to 0 (the paper's hard gate).
+        relative_threshold (float): ρ in ``[0, 1]``: a stream is in agent i's relevant set only
+            if also ``w_ij ≥ ρ max_k w_kj`` (:func:`relevant_pairs`), in every use of the sets
+            (the gate, :meth:`relevant_set`). Defaults to 0 (the paper's ``w_ij > ε`` alone).
         team_reward (bool): replace every reward stream by the sum of all agents' rewards.
         clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
             float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
@@ -232,6 +262,7 @@ class PRDLoss(CreditAssignmentLoss):
         relevance_threshold: float = 0.01,
         keep_own_stream: bool = False,
         dropped_stream_weight: float = 0.0,
+        relative_threshold: float = 0.0,
         team_reward: bool = False,
         clip_epsilon: float | None = None,
         entropy_coeff: float = 1e-3,
@@ -248,6 +279,8 @@ class PRDLoss(CreditAssignmentLoss):
             raise ValueError(f"mode must be one of {PRD_MODES}, got {mode!r}")
         if relevance_threshold < 0:
             raise ValueError(f"relevance_threshold must be >= 0, got {relevance_threshold}")
+        if not 0 <= relative_threshold <= 1:
+            raise ValueError(f"relative_threshold must be in [0, 1], got {relative_threshold}")
         if not 0 <= dropped_stream_weight <= 1:
             raise ValueError(
                 f"dropped_stream_weight must be in [0, 1], got {dropped_stream_weight}"
@@ -271,6 +304,7 @@ class PRDLoss(CreditAssignmentLoss):
         self.clip_epsilon = clip_epsilon
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
         self.register_coeff_buffer("dropped_stream_weight", float(dropped_stream_weight))
+        self.relative_threshold = float(relative_threshold)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # a loss saved before a buffer existed trained with its old value (β = 0: the hard gate)
@@ -302,6 +336,7 @@ class PRDLoss(CreditAssignmentLoss):
             threshold=self.relevance_threshold,
             keep_own_stream=self.keep_own_stream,
             dropped_stream_weight=self.dropped_stream_weight,
+            relative_threshold=self.relative_threshold,
         )
 
     def agent_advantage(
@@ -341,14 +376,16 @@ class PRDLoss(CreditAssignmentLoss):
     def relevant_set(
         self, tensordict: TensorDictBase, threshold: float | None = None
     ) -> torch.Tensor:
-        """The learned relevant sets ``w_ij > ε`` (bool ``[*B, M, M]``) on ``tensordict``'s steps.
+        """The learned relevant sets (bool ``[*B, M, M]``, :func:`relevant_pairs` with this
+        loss's ε and ρ) on ``tensordict``'s steps.
 
         ``[..., i, j]`` true means the current critic puts agent j's reward stream in agent i's
         relevant set; ``threshold`` defaults to the loss's current ε. This is PRD's set in every
         mode (only ``"prd"`` trains with it), for comparison with a task's influence graph.
         """
         weight = self.attention_weight(tensordict)
-        return weight > (self.relevance_threshold if threshold is None else threshold)
+        threshold = self.relevance_threshold if threshold is None else threshold
+        return relevant_pairs(weight, threshold, self.relative_threshold)
 
     # -- critic --------------------------------------------------------------------------------
 

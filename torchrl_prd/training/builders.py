@@ -110,6 +110,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             critic.to(cfg.device),
             mode=algo.mode,
             relevance_threshold=algo.relevance_threshold.start,
+            relative_threshold=algo.relevance_threshold.relative,
             keep_own_stream=algo.keep_own_stream,
             team_reward=algo.team_reward,
             clip_epsilon=algo.clip_epsilon,

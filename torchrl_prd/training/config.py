@@ -139,6 +139,7 @@ ADDED_SINCE = {
     "optim.precision": "fp32",
     "algorithm.keep_own_stream": False,
     "algorithm.relevance_threshold.per_agent": False,
+    "algorithm.relevance_threshold.relative": 0.0,
     "algorithm.shared_warmup_episodes": 0,
 }
 # sections added since: a run saved before never used them, any value rebuilds it
@@ -179,7 +180,9 @@ def _set(tree: dict, key: str, value: Any) -> None:
     tree[leaf] = value
 
 
-def upgrade_config(cfg: DictConfig | dict, *, warn: bool = False, saved: bool = False) -> DictConfig:
+def upgrade_config(
+    cfg: DictConfig | dict, *, warn: bool = False, saved: bool = False
+) -> DictConfig:
     """``cfg`` in today's layout; a config saved by an earlier version keeps its meaning.
 
     Keys of earlier layouts move to their new names (:data:`MOVED`; the first layout's one
@@ -282,7 +285,7 @@ def validate_config(cfg: DictConfig) -> DictConfig:
     if algo.loss == "prd":
         if algo.mode not in PRD_MODES:
             raise ConfigError(f"algorithm.mode={algo.mode!r} must be one of {list(PRD_MODES)}")
-        for name in ("start", "end"):
+        for name in ("start", "end", "relative"):
             _in_unit_interval(cfg, f"algorithm.relevance_threshold.{name}")
         _positive_int(cfg, "algorithm.relevance_threshold.episodes", minimum=0)
         _positive_int(cfg, "algorithm.shared_warmup_episodes", minimum=0)

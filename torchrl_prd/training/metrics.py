@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_prd.objectives import PRDLoss
+from torchrl_prd.objectives import PRDLoss, relevant_pairs
 from torchrl_prd.training.precision import autocast, data_device
 
 __all__ = [
@@ -152,7 +152,8 @@ def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> 
 def relevance_metrics(
     loss: PRDLoss, data: TensorDictBase, influence: torch.Tensor, *, precision: str = "fp32"
 ) -> dict[str, float]:
-    """The learned relevant sets ``w_ij > ε`` and the attention behind them, against the task.
+    """The learned relevant sets (the loss's rule, ``w_ij > ε`` by default) and the attention
+    behind them, against the task.
 
     Set size (mean |R_i|) and precision/recall at the loss's ε, plus the threshold-free
     attention mass on true influencers, top-1 accuracy and the agent mass of uninfluenced
@@ -161,7 +162,7 @@ def relevance_metrics(
     """
     with autocast(precision, data_device(data)):
         weight = loss.attention_weight(data)
-    relevant = weight > loss.relevance_threshold
+    relevant = relevant_pairs(weight, loss.relevance_threshold, loss.relative_threshold)
     precision, recall = relevant_set_precision_recall(relevant, influence)
     metrics = {
         "train/relevance/set_size": relevant.float().sum(-1).mean().item(),

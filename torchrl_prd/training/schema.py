@@ -91,6 +91,7 @@ class ThresholdScheduleConfig:
     end: float
     episodes: int
     per_agent: bool  # start and end are fractions of uniform attention, ε = c / M
+    relative: float  # ρ: j ∈ R_i also needs w_ij ≥ ρ max_k w_kj (0: the paper's rule)
 
 
 @dataclass
