@@ -57,7 +57,7 @@ def test_the_relative_threshold_reaches_the_loss_and_the_logged_sets(tmp_path):
     run = build(tiny_config("algorithm.relevance_threshold.relative=0.95",
                             "algorithm.relevance_threshold.start=0.01"))
     assert run.loss.relative_threshold == 0.95
-    assert build(tiny_config()).loss.relative_threshold == 0.0  # the paper's rule by default
+    assert build(tiny_config()).loss.relative_threshold == 0.2  # conf/algorithm/prd_ac.yaml
     (data,) = collect(run, 1)
     weight = run.loss.attention_weight(data)
     expected = relevant_pairs(weight, 0.01, 0.95)

@@ -1,4 +1,5 @@
-# PRD-AC: each agent keeps the reward streams j with attention w_ij > ε (paper, eq. 6).
+# PRD-AC: each agent keeps the reward streams j with attention w_ij > ε (paper, eq. 6) and,
+# measured better here (docs/results.md), at least a fifth of stream j's largest weight.
 # The PRD family (PRDLoss) inherits this file; shared keys are in conf/prd_ac.yaml's `algorithm`.
 name: prd_ac
 loss: prd               # PRDLoss (prd | coma | coma_indiv)
@@ -12,5 +13,5 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   end: 0.01
   episodes: 15000
   per_agent: false      # true: start and end are fractions c of uniform attention, ε = c / M
-  relative: 0.0         # ρ > 0: j ∈ R_i also needs w_ij ≥ ρ · (stream j's largest weight)
+  relative: 0.2         # ρ: j ∈ R_i also needs w_ij ≥ ρ · (stream j's largest weight); 0: the paper
 shared_warmup_episodes: 0  # N > 0: dropped streams keep a weight falling 1 -> 0 over N episodes

@@ -180,7 +180,9 @@ class PRDLoss(CreditAssignmentLoss):
             end=0, ...)``) restores that warm-up. Defaults to 0 (the paper's hard gate).
         relative_threshold (float): ρ in ``[0, 1]``: a stream is in agent i's relevant set only
             if also ``w_ij ≥ ρ max_k w_kj`` (:func:`relevant_pairs`), in every use of the sets
-            (the gate, :meth:`relevant_set`). Defaults to 0 (the paper's ``w_ij > ε`` alone).
+            (the gate, :meth:`relevant_set`). Defaults to 0 (the paper's ``w_ij > ε`` alone);
+            the training recipe (``conf/algorithm/prd_ac.yaml``) uses 0.2, measured in
+            ``docs/results.md``.
         team_reward (bool): replace every reward stream by the sum of all agents' rewards.
         clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
             float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
