@@ -126,10 +126,11 @@ def main(argv=None) -> dict[str, float]:
             print(f"  {name.removeprefix('eval/info/'):<24} {value:.4f}  (mean per agent and step)")
     if args.gif:
         write_gif(frames, args.gif, fps=args.fps)
-        arrows = (
-            f"; arrows i -> j where w_ij > ε = {float(run.loss.relevance_threshold):.4g}"
-            if draws_relevance else ""
-        )
+        arrows = ""
+        if draws_relevance:
+            arrows = f"; arrows i -> j where w_ij > ε = {float(run.loss.relevance_threshold):.4g}"
+            if run.loss.relative_threshold > 0:
+                arrows += f" and w_ij ≥ {run.loss.relative_threshold:g} max_k w_kj"
         print(f"wrote {args.gif}: {len(frames)} frames of episode {args.env_index}{arrows}")
     return metrics
 

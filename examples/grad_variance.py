@@ -24,7 +24,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("run_dir", type=Path, help="a run directory of examples/prd_ac.py")
     parser.add_argument("--episodes", type=int, default=100, help="estimates per checkpoint")
     parser.add_argument(
-        "--threshold", type=float, default=0.01, help="ε of the PRD relevant set (w_ij > ε)"
+        "--threshold", type=float, default=0.01,
+        help="ε of the PRD relevant set (w_ij > ε; the run's relative threshold ρ applies too)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seeds the measured episodes")
     parser.add_argument("--out", type=Path, default=None, help="output folder")

@@ -330,7 +330,7 @@ def test_precision_recall_shape_errors():
 
 
 def naive_attention_recovery(weight, influence):
-    """Per-sample, per-column loops of :func:`attention_recovery`'s three statistics."""
+    """Per-sample, per-column (and per-pair) loops of :func:`attention_recovery`'s statistics."""
     mass, hits, uninfluenced = [], [], []
     for w in weight.reshape(-1, *weight.shape[-2:]):
         for j in range(w.shape[-1]):
@@ -379,5 +379,8 @@ def test_attention_recovery_on_hand_built_attention():
     separated = attention_recovery(influence.float(), influence)
     assert separated["influence_auc"] == 1.0
     assert attention_recovery(1.0 - influence.float(), influence)["influence_auc"] == 0.0
+    broken = weight.clone()
+    broken[0, 0] = math.nan
+    assert math.isnan(attention_recovery(broken, influence)["influence_auc"])
     with pytest.raises(ValueError, match=r"\[M, M\]"):
         attention_recovery(weight, torch.ones(4, 4))

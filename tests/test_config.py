@@ -15,7 +15,7 @@ from torchrl_prd.training import (
     upgrade_config,
     validate_config,
 )
-from torchrl_prd.training.config import _pop, ADDED_SINCE
+from torchrl_prd.training.config import ADDED_SINCE
 
 # .hydra/config.yaml of a COMA run saved by the layout before this one (γ and the
 # coefficients in a `loss` section; COMA carrying PRD-AC's options)
@@ -122,8 +122,9 @@ def test_checkpoints_and_runs_of_earlier_versions_restore(layout, tmp_path):
 def test_a_run_saved_in_todays_layout_before_an_option_existed_restores(tmp_path):
     """A run saved before the last options were added: same layout, fewer keys."""
     saved = OmegaConf.to_container(tiny_config())
-    for key in ("model.prd_critic.null_floor", "algorithm.shared_warmup_episodes"):
-        assert _pop(saved, key) is not None
+    del saved["model"]["prd_critic"]["null_floor"]
+    del saved["algorithm"]["shared_warmup_episodes"]
+    del saved["algorithm"]["relevance_threshold"]["relative"]
     saved = OmegaConf.create(saved)
     run_dir = tmp_path / "run"
     (run_dir / ".hydra").mkdir(parents=True)
@@ -135,6 +136,7 @@ def test_a_run_saved_in_todays_layout_before_an_option_existed_restores(tmp_path
     restored = restore(run_dir)
     assert restored.cfg.model.prd_critic.null_floor == ADDED_SINCE["model.prd_critic.null_floor"]
     assert restored.cfg.algorithm.shared_warmup_episodes == 0
+    assert restored.loss.relative_threshold == 0.0  # the paper's rule, which it trained with
     assert Run.load(run_dir).config.model.prd_critic.null_floor == 0.0
     # a config written today must still name what it lacks
     with pytest.raises(ConfigError, match="missing option.*null_floor"):

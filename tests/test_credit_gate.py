@@ -97,6 +97,8 @@ def test_relative_threshold_keeps_what_is_near_the_stream_s_strongest_weight():
     assert torch.equal(relevant_pairs(weight, 0.01), weight > 0.01)  # ρ = 0: the paper
     # on W: column 2 (0.60, 0.395, 0.005) keeps agent 1 at ρ = 0.6 (0.395 ≥ 0.36), not at 0.7
     assert relevant_pairs(W, 0.01, 0.6)[1, 2] and not relevant_pairs(W, 0.01, 0.7)[1, 2]
+    with pytest.raises(ValueError, match=r"relative_threshold must be in \[0, 1\], got 1.5"):
+        relevant_pairs(W, 0.01, 1.5)
     # the other modes do not read ρ
     for mode in ("prd_soft", "shared", "greedy"):
         gate = credit_gate(W, mode=mode, relative_threshold=0.9)

@@ -191,6 +191,12 @@ def test_a_loss_saved_before_the_warmup_weight_existed_loads_with_the_hard_gate(
     with pytest.raises(RuntimeError, match="relevance_threshold"):  # others are still required
         del state["relevance_threshold"]
         loss.load_state_dict(state)
+    # a partial state (only some networks, strict=False) leaves a running warm-up alone
+    warming = build_loss(dropped_stream_weight=0.7)
+    warming.load_state_dict(
+        {k: v for k, v in state.items() if k.startswith("actor_network")}, strict=False
+    )
+    assert warming.dropped_stream_weight.item() == pytest.approx(0.7)
 
 
 def test_ppo_clip_matches_plain_gradient_at_ratio_one_and_clips_away():

@@ -13,5 +13,5 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   end: 0.01
   episodes: 15000
   per_agent: false      # true: start and end are fractions c of uniform attention, ε = c / M
-  relative: 0.2         # ρ: j ∈ R_i also needs w_ij ≥ ρ · (stream j's largest weight); 0: the paper
+  relative: 0.2         # ρ: j ∈ R_i also needs w_ij ≥ ρ max_k w_kj; 0: the paper's rule
 shared_warmup_episodes: 0  # N > 0: dropped streams keep a weight falling 1 -> 0 over N episodes

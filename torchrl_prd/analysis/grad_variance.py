@@ -190,7 +190,7 @@ def policy_gradient_variance(
     Args:
         loss (PRDLoss): Holds the actor and critic; it is not changed (each mode's gate comes
             from :func:`~torchrl_prd.objectives.credit_gate`, with the loss's
-            ``keep_own_stream``).
+            ``keep_own_stream`` and ``relative_threshold``).
         data (TensorDictBase): ``[E, T]``: ``E ≥ 2`` independent episodes, one per row (e.g. from
             :func:`collect_episodes`).
         modes (sequence of str): Modes of :data:`~torchrl_prd.objectives.PRD_MODES` to measure.
@@ -227,7 +227,8 @@ def policy_gradient_variance(
     results = {}
     for mode in modes:
         gate = credit_gate(
-            weight, mode=mode, threshold=threshold, keep_own_stream=loss.keep_own_stream
+            weight, mode=mode, threshold=threshold, keep_own_stream=loss.keep_own_stream,
+            relative_threshold=loss.relative_threshold,
         )
         gradients = per_episode_policy_gradients(loss, data, gate)
         set_size = gate.sum(-1).mean(-1)[steps].mean()

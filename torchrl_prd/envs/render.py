@@ -8,7 +8,7 @@ cells, paired partners, social-dilemma teams) and shaped by its ``agent_roles()`
 assemblers are squares).
 
 Given a relevant-set matrix ``relevant`` ``[M, M]`` -- ``[i, j]``: agent i is credited with
-agent j's reward stream, PRD's ``j in R_i <=> w_ij > eps`` -- it also draws an arrow
+agent j's reward stream, PRD's ``j in R_i`` (``PRDLoss.relevant_set``) -- it also draws an arrow
 ``i -> j`` in agent i's colour for every credited pair and a ring around agent i for
 ``[i, i]``. A float matrix in ``[0, 1]`` (attention weights ``w_ij``) fades each arrow towards
 the background by its weight; a bool matrix draws every credited pair at full strength.

@@ -40,10 +40,18 @@ def relevant_pairs(
 
         j \in R_i \iff w_{ij} > \epsilon \ \text{and}\ w_{ij} \ge \rho \max_k w_{kj}
 
-    The paper's rule is ``ρ = 0`` (``relative_threshold``). ``ρ > 0`` also drops an agent
-    whose weight is a small share of stream j's strongest: a threshold that follows each
-    column's scale where one ε fits some columns and not others.
+    The maximum is over the agents k (a null slot's weight does not count). The paper's rule
+    is ``ρ = 0``. ``ρ > 0`` also drops an agent whose weight is a small share of stream j's
+    strongest: a threshold that follows each column's scale where one ε fits some columns and
+    not others.
+
+    Args:
+        attention_weight (torch.Tensor): ``[*B, M, M]``, ``[..., i, j] = w_ij``.
+        threshold (float or torch.Tensor): ε. Defaults to 0.01.
+        relative_threshold (float): ρ in ``[0, 1]``. Defaults to 0 (the paper).
     """
+    if not 0 <= relative_threshold <= 1:
+        raise ValueError(f"relative_threshold must be in [0, 1], got {relative_threshold}")
     w = attention_weight.detach()
     relevant = w > threshold
     if relative_threshold > 0:
@@ -309,9 +317,11 @@ class PRDLoss(CreditAssignmentLoss):
         self.relative_threshold = float(relative_threshold)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # a loss saved before a buffer existed trained with its old value (β = 0: the hard gate)
+        # a whole loss saved before a buffer existed trained with its old value (β = 0: the
+        # hard gate); a partial state (strict=False) must not reset a buffer it does not hold
+        whole = prefix + "relevance_threshold" in state_dict
         for name, value in self._buffers_added_since.items():
-            if prefix + name not in state_dict:
+            if whole and prefix + name not in state_dict:
                 state_dict[prefix + name] = torch.tensor(value)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
@@ -378,8 +388,9 @@ class PRDLoss(CreditAssignmentLoss):
     def relevant_set(
         self, tensordict: TensorDictBase, threshold: float | None = None
     ) -> torch.Tensor:
-        """The learned relevant sets (bool ``[*B, M, M]``, :func:`relevant_pairs` with this
-        loss's ε and ρ) on ``tensordict``'s steps.
+        """The learned relevant sets (bool ``[*B, M, M]``) on ``tensordict``'s steps.
+
+        They are :func:`relevant_pairs` with this loss's ε and ρ.
 
         ``[..., i, j]`` true means the current critic puts agent j's reward stream in agent i's
         relevant set; ``threshold`` defaults to the loss's current ε. This is PRD's set in every

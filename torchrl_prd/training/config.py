@@ -191,6 +191,11 @@ def upgrade_config(
     added since (:data:`SECTIONS_ADDED_SINCE`, unused by such a run) their defaults. A
     config that is partly written (a run's few fields) stays partial. With ``warn``, a config
     that needed moving raises a :class:`FutureWarning` naming the old and new keys.
+
+    A config in today's layout gets the options of :data:`ADDED_SINCE` it lacks only with
+    ``saved=True``: the config of a run saved before they existed (a checkpoint's or a run
+    directory's), which trained without them. A config written today that lacks one stays
+    incomplete, and :func:`validate_config` names it.
     """
     tree = OmegaConf.to_container(cfg, resolve=False) if OmegaConf.is_config(cfg) else cfg
     tree = typing.cast(dict, OmegaConf.to_container(OmegaConf.create(tree)))  # a deep copy

@@ -122,6 +122,8 @@ def _ranking_auc(score: torch.Tensor, positive: torch.Tensor) -> float:
     score = score[positive]
     if score.numel() == 0 or negative.numel() == 0:
         return float("nan")
+    if score.isnan().any() or negative.isnan().any():
+        return float("nan")  # sort and searchsorted would rank a NaN above everything
     below = torch.searchsorted(negative, score, side="left")  # negatives strictly below
     not_above = torch.searchsorted(negative, score, side="right")
     wins = (below + not_above).sum().item() / 2
@@ -152,12 +154,12 @@ def episode_metrics(data: TensorDictBase, info_keys: list[str], prefix: str) -> 
 def relevance_metrics(
     loss: PRDLoss, data: TensorDictBase, influence: torch.Tensor, *, precision: str = "fp32"
 ) -> dict[str, float]:
-    """The learned relevant sets (the loss's rule, ``w_ij > ε`` by default) and the attention
-    behind them, against the task.
+    """The learned relevant sets and the attention behind them, against the task.
 
-    Set size (mean |R_i|) and precision/recall at the loss's ε, plus the threshold-free
-    attention mass on true influencers, top-1 accuracy and the agent mass of uninfluenced
-    streams (:func:`~torchrl_prd.analysis.attention_recovery`). The critic runs at the
+    Set size (mean |R_i|) and precision/recall of the sets the loss's gate uses (its ε and ρ,
+    :func:`~torchrl_prd.objectives.relevant_pairs`), plus the threshold-free attention mass on
+    true influencers, top-1 accuracy, influence AUC and the agent mass of uninfluenced streams
+    (:func:`~torchrl_prd.analysis.attention_recovery`). The critic runs at the
     training's ``precision`` (its weights come out fp32 either way).
     """
     with autocast(precision, data_device(data)):
