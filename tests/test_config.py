@@ -63,3 +63,25 @@ def test_the_critic_section_mirrors_the_critic_constructor():
         assert field.name in parameters, field.name
         if field.name != "embed_dim":  # the tiny config narrows the networks
             assert recipe[field.name] == parameters[field.name].default, field.name
+
+
+def test_the_relevance_section_mirrors_the_estimator_constructor():
+    """algorithm.relevance (less its estimator's name) is passed to ActionTestRelevance as
+    keyword arguments, at the library's defaults; each name in the choices builds."""
+    import dataclasses
+    import inspect
+
+    from torchrl_prd.modules.relevance import ActionTestRelevance, RELEVANCE_ESTIMATORS
+    from torchrl_prd.training.schema import RelevanceConfig
+
+    parameters = inspect.signature(ActionTestRelevance).parameters
+    recipe = tiny_config().algorithm.relevance
+    for field in dataclasses.fields(RelevanceConfig):
+        if field.name != "estimator":
+            assert recipe[field.name] == parameters[field.name].default, field.name
+    assert set(RELEVANCE_ESTIMATORS) == {"attention", "action_test"}
+
+
+def test_an_unknown_relevance_estimator_is_named():
+    with pytest.raises(ConfigError, match="algorithm.relevance.estimator"):
+        validate_config(tiny_config("algorithm.relevance.estimator=attn"))

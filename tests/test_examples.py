@@ -131,19 +131,27 @@ def test_critic_minibatches_give_the_critic_its_own_steps(train, tmp_path, monke
     assert steps[2] == {"actor_optim": {2}, "critic_optim": {2 * (1 + 2)}}  # ceil(3 / 2)
 
 
-def test_resumed_run_ends_with_the_uninterrupted_parameters(train, tmp_path, monkeypatch):
+@pytest.mark.parametrize("algorithm", [
+    ["algorithm=prd_ppo"],
+    # the action test's running evidence (buffers sized by the first batch) is resumed too
+    ["algorithm=prd_ac", "algorithm.relevance.estimator=action_test"],
+])
+def test_resumed_run_ends_with_the_uninterrupted_parameters(train, tmp_path, monkeypatch,
+                                                            algorithm):
     for name in ("straight", "interrupted"):
         (tmp_path / name).mkdir()
     monkeypatch.chdir(tmp_path / "straight")
-    train(tiny_config("collector.iterations=4", "algorithm=prd_ppo"))
+    train(tiny_config("collector.iterations=4", *algorithm))
     monkeypatch.chdir(tmp_path / "interrupted")
-    train(tiny_config("collector.iterations=2", "algorithm=prd_ppo"))
-    train(tiny_config("collector.iterations=4", "algorithm=prd_ppo",
+    train(tiny_config("collector.iterations=2", *algorithm))
+    train(tiny_config("collector.iterations=4", *algorithm,
                       f"resume={tmp_path / 'interrupted' / 'checkpoints' / 'last.pt'}"))
     straight = load_checkpoint(tmp_path / "straight" / "checkpoints" / "last.pt")
     resumed = load_checkpoint(tmp_path / "interrupted" / "checkpoints" / "last.pt")
     assert resumed["iteration"] == straight["iteration"] == 4
     assert resumed["episodes"] == straight["episodes"]
+    if "algorithm=prd_ac" in algorithm:
+        assert straight["loss"]["relevance_estimator.sum"].numel() > 0
     for key, value in straight["loss"].items():
         assert torch.equal(resumed["loss"][key], value), key
     for optim in ("actor_optim", "critic_optim"):

@@ -6,7 +6,14 @@ VMAS environments (:mod:`torchrl_prd.envs`), :class:`ActorCriticUpdater` (the up
 collected batch, with the critic's own minibatch steps) and :func:`load_policy` for a trained
 team.
 """
-from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
+from torchrl_prd.modules import (
+    ActionTestRelevance,
+    AttentionRelevance,
+    COMACritic,
+    COMAIndivCritic,
+    make_prd_actor,
+    PRDCritic,
+)
 from torchrl_prd.objectives import (
     ActorCriticUpdater,
     COMAIndivLoss,
@@ -30,6 +37,8 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'torchrl_prd' has no attribute {name!r}")
 
 __all__ = [
+    "ActionTestRelevance",
+    "AttentionRelevance",
     "ActorCriticUpdater",
     "COMACritic",
     "COMAIndivCritic",

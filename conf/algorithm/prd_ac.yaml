@@ -12,3 +12,10 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   end: 0.01
   episodes: 15000
   relative: 0.2         # ρ: j ∈ R_i also needs w_ij ≥ ρ max_k w_kj; 0: the paper's rule
+relevance:               # the estimator of how much agent i's action matters to stream j
+  estimator: attention  # attention: the critic's w_ij (paper) | action_test: a running z-test of
+                        # Â_ij against agent i's centred action (ActionTestRelevance)
+  state_conditioned: true   # action_test: the action crossed with agent i's observation
+  smoothing: 0.95       # action_test: per-batch decay of the evidence (~20 batches)
+  min_action_variance: 0.05  # action_test: an agent's rows are frozen below this action variance
+  alpha: 0.05           # action_test: family-wise level of the significance over the M² pairs

@@ -2,9 +2,10 @@
 from torchrl_prd.modules.actor import make_prd_actor, OwnFirstObservations
 from torchrl_prd.modules.coma_critic import COMACritic, COMAIndivCritic
 from torchrl_prd.modules.prd_critic import PRDCritic, PRDCriticNet
-from torchrl_prd.modules.relevance import AttentionRelevance
+from torchrl_prd.modules.relevance import ActionTestRelevance, AttentionRelevance
 
 __all__ = [
+    "ActionTestRelevance",
     "AttentionRelevance",
     "COMACritic",
     "COMAIndivCritic",

@@ -9,15 +9,31 @@ and the critic's outputs (``pairwise_value``, ``attention_weight``) and writes `
 The loss detaches it: the gate passes no gradient. A new idea for relevance is one new module
 here.
 
-:class:`AttentionRelevance`, the default, is the paper's: the critic's attention ``w_ij``.
+- :class:`AttentionRelevance`, the default, is the paper's: the critic's attention ``w_ij``.
+  It reads states: whose state predicts stream j, not whose action moves it.
+- :class:`ActionTestRelevance` tests actions: a held-out regression of the pairwise advantage
+  ``Â_ij`` on agent i's centred action, a randomised experiment because decentralised actions
+  are drawn independently given the state.
+
+An estimator that learns across batches keeps a running estimate (like TorchRL's ``VecNorm``):
+its forward updates it, and inside :meth:`ActionTestRelevance.frozen` it only reads it, which
+is how :meth:`PRDLoss.relevance <torchrl_prd.PRDLoss.relevance>` reports it without updating.
 """
 from __future__ import annotations
 
+import contextlib
+
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["AttentionRelevance"]
+from torchrl_prd.modules.action_spaces import onehot_actions
+
+__all__ = ["ActionTestRelevance", "AttentionRelevance", "RELEVANCE_ESTIMATORS"]
+
+#: the estimators by name (the training config's ``algorithm.relevance.estimator``)
+RELEVANCE_ESTIMATORS = ("attention", "action_test")
 
 
 class AttentionRelevance(TensorDictModuleBase):
@@ -46,3 +62,242 @@ class AttentionRelevance(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]).detach())
         return tensordict
+
+
+class ActionTestRelevance(TensorDictModuleBase):
+    r"""Relevance from a randomised experiment on each agent's action: a running z-test.
+
+    Decentralised agents draw their actions independently given the state, so agent i's
+    centred action ``c_i = onehot(a_i) − π_i(s)`` (``a_i − E_π[a_i]`` for a continuous policy)
+    has mean zero given the state and the other agents' actions, and any correlation between
+    it and the pairwise advantage ``Â_ij = G^λ_j − V_ij(s, a_{-i})`` was caused by ``a_i``:
+    ``V_ij`` does not see ``a_i``. That correlation is stream j's share of agent i's policy
+    gradient, ``E[∇ log π_i · Â_ij]``; where it is zero for every state, dropping j from i's
+    credit costs no bias and removes j's variance. Per pair, each trajectory gives
+
+    .. math::
+
+        u_{ij} = \sum_t x_{i,t}\, \hat A_{ij,t}, \qquad x_i = c_i \otimes [1, o_i]
+
+    (the effect's sign may depend on agent i's standardised observation;
+    ``state_conditioned=False`` keeps ``c_i`` alone, a test of the mean policy-gradient term).
+    Trajectories are independent, so the P features' (weighted) means have a chi-square
+    statistic ``χ²_ij = Σ_p n_eff mean_p² / var_p`` (≈ χ²_P without influence; the
+    features' correlation is ignored), made near normal by Wilson–Hilferty,
+    ``z_ij = ((χ²_ij / P)^{1/3} − 1 + 2 / 9P) / √(2 / 9P)``. With the soft significance
+    ``s_ij = σ(z_ij − z*)``, ``z* = Φ^{-1}(1 − α / M²)`` (Bonferroni over the M² pairs: about
+    1 for a pair whose influence is established, about 0 for one without, ½ at the critical
+    value), the relevance is
+
+    .. math::
+
+        r_{ij} = s_{ij} + 1 - \max_k s_{kj}
+
+    so a stream with an established influencer keeps the agents near significance (PRD's
+    relative rule ρ reads ``s``), and a stream with none keeps every agent, Shared-AC's credit,
+    until one emerges: a missed influence costs bias, a kept null only variance.
+
+    The sums are running over batches with decay ``smoothing`` (β: about ``1 / (1 − β)``
+    batches of evidence; ``n_eff = (Σw)² / Σw²`` of the weights), so evidence accumulates
+    while the policy moves. Late in training a policy becomes near-deterministic and ``c_i``
+    vanishes: agent i's rows are frozen (their sums kept) while its action variance
+    ``E Σ_a c_ia²`` (``1 − Σ_a π_a²`` for a categorical policy) is below
+    ``min_action_variance``, so a converged policy keeps the pairs it learned from. Before any
+    batch every pair is relevant (all ones).
+
+    Cost per batch: O(frames · M² · P) for the trajectories' sums, ``P = (A − 1)(1 + obs)``
+    (``A − 1`` without state features; ``D`` for D-dim continuous actions); memory
+    O(trajectories · M² · P) for one batch and O(M² · P) across batches.
+
+    Args:
+        n_agents (int): M.
+
+    Keyword Args:
+        state_conditioned (bool): features ``c_i ⊗ [1, o_i]`` (True) or ``c_i`` alone.
+            Defaults to True.
+        continuous_actions (bool): the policy is continuous (``c_i = a_i − E_π[a_i]``);
+            for a categorical one the last action's column of ``c_i`` is dropped (the
+            columns sum to 0). Defaults to False.
+        smoothing (float): β in ``[0, 1)``. Defaults to 0.95.
+        min_action_variance (float): the freeze floor, ``≥ 0``. Defaults to 0.05.
+        alpha (float): the family-wise level of ``z*``, in ``(0, 1)``. Defaults to 0.05.
+        group (str): the agents' group key. Defaults to ``"agents"``.
+        observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
+            default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``
+            (the policy's probabilities, or expected action, that the loss writes),
+            ``(group, "pairwise_advantage")`` (``Â_ij`` ``[*B, M, M, 1]``) and
+            ``(group, "relevance")``.
+
+    Examples:
+        >>> loss = PRDLoss(actor, critic, relevance_estimator=ActionTestRelevance(n_agents))
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        *,
+        state_conditioned: bool = True,
+        continuous_actions: bool = False,
+        smoothing: float = 0.95,
+        min_action_variance: float = 0.05,
+        alpha: float = 0.05,
+        group: str = "agents",
+        observation_key: NestedKey | None = None,
+        action_key: NestedKey | None = None,
+        probs_key: NestedKey | None = None,
+        advantage_key: NestedKey | None = None,
+        relevance_key: NestedKey | None = None,
+    ):
+        super().__init__()
+        if int(n_agents) != n_agents or n_agents < 1:
+            raise ValueError(f"n_agents must be a positive integer, got {n_agents}")
+        if not 0 <= smoothing < 1:
+            raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
+        if not min_action_variance >= 0:
+            raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
+        if not 0 < alpha < 1:
+            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+        self.n_agents = int(n_agents)
+        self.state_conditioned = bool(state_conditioned)
+        self.continuous_actions = bool(continuous_actions)
+        self.smoothing = float(smoothing)
+        self.min_action_variance = float(min_action_variance)
+        self.critical_z = float(torch.special.ndtri(torch.tensor(1 - alpha / n_agents**2)))
+        self.in_keys = [
+            observation_key or (group, "observation"),
+            action_key or (group, "action"),
+            probs_key or (group, "probs"),
+            advantage_key or (group, "pairwise_advantage"),
+        ]
+        self.out_keys = [relevance_key or (group, "relevance")]
+        # per agent i: the running (decayed) trajectory count and the sum of its squared
+        # weights [M], and the sums of u_ij, u_ij² [M, M, P] (P is known at the first batch)
+        self.register_buffer("count", torch.zeros(self.n_agents))
+        self.register_buffer("count_sq", torch.zeros(self.n_agents))
+        self.register_buffer("sum", torch.zeros(0))
+        self.register_buffer("sum_sq", torch.zeros(0))
+        self._frozen = False
+
+    @contextlib.contextmanager
+    def frozen(self):
+        """Read the running estimate without updating it (``forward`` then needs only the
+        observations, for the batch shape)."""
+        previous, self._frozen = self._frozen, True
+        try:
+            yield self
+        finally:
+            self._frozen = previous
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("sum", "sum_sq"):  # sized by the first batch: take the saved size
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation_key, action_key, probs_key, advantage_key = self.in_keys
+        observation = tensordict.get(observation_key)
+        if observation.shape[-2] != self.n_agents:
+            raise ValueError(
+                f"{observation_key!r} has {observation.shape[-2]} agents "
+                f"{tuple(observation.shape)}, this estimator was built for {self.n_agents}"
+            )
+        if not self._frozen:
+            self.update(
+                observation,
+                tensordict.get(action_key),
+                tensordict.get(probs_key),
+                tensordict.get(advantage_key),
+            )
+        shape = observation.shape[:-2] + (self.n_agents, self.n_agents)
+        tensordict.set(self.out_keys[0], self.relevance().to(observation.device).expand(shape))
+        return tensordict
+
+    def statistic(self) -> torch.Tensor:
+        """The standardised chi-square ``z_ij`` ``[M, M]`` of the evidence so far (``nan``
+        before any batch)."""
+        if not self.count.any():
+            return torch.full((self.n_agents, self.n_agents), float("nan"))
+        count = self.count.view(-1, 1, 1)
+        mean = self.sum / count
+        var = (self.sum_sq / count - mean**2).clamp_min(1e-12)
+        # a weighted mean's variance is var Σw² / (Σw)²: n_eff = (Σw)² / Σw² samples
+        effective = (self.count**2 / self.count_sq.clamp_min(1e-12)).view(-1, 1, 1)
+        k = self.sum.shape[-1]
+        chi2 = (effective * mean**2 / var).sum(-1)
+        # Wilson-Hilferty: (χ²/k)^(1/3) is near normal, which a plain (χ² − k)/√(2k) is not
+        # in the tail a Bonferroni level reads when k is small
+        return ((chi2 / k) ** (1 / 3) - (1 - 2 / (9 * k))) / (2 / (9 * k)) ** 0.5
+
+    def relevance(self) -> torch.Tensor:
+        """``s_ij + 1 − max_k s_kj`` with ``s = σ(z − z*)``, ``[M, M]``; all ones before any
+        batch."""
+        if not self.count.any():
+            return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
+        significance = self.significance()
+        return significance + 1 - significance.amax(-2, keepdim=True)
+
+    def significance(self) -> torch.Tensor:
+        """The soft significance ``s_ij = σ(z_ij − z*)`` ``[M, M]`` of the evidence so far."""
+        return torch.sigmoid(self.statistic() - self.critical_z)
+
+    @torch.no_grad()
+    def update(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        probs: torch.Tensor,
+        advantage: torch.Tensor,
+    ) -> None:
+        """Fold one batch into the running sums.
+
+        ``observation`` ``[*B, M, obs]``, ``action`` as the data holds it, ``probs``
+        ``[*B, M, A]``, ``advantage`` ``[*B, M, M, 1]``. A batch ``[trajectories, T]`` gives
+        one sample per trajectory; a flat batch one per frame.
+        """
+        batch_shape, n_agents = probs.shape[:-2], self.n_agents
+        if advantage.shape != batch_shape + (n_agents, n_agents, 1):
+            raise ValueError(
+                f"{self.in_keys[3]!r} must be the pairwise advantage "
+                f"{tuple(batch_shape + (n_agents, n_agents, 1))}, got {tuple(advantage.shape)}"
+            )
+        onehot = onehot_actions(
+            action, probs.shape[-1], batch_shape=probs.shape[:-1], key=self.in_keys[1]
+        )
+        with torch.autocast(probs.device.type, enabled=False):
+            centred = (onehot - probs).float()
+            variance = centred.pow(2).sum(-1).flatten(0, -2).mean(0)
+            active = variance >= self.min_action_variance
+            if not self.continuous_actions:  # Σ_a c_a = 0: the last choice adds nothing
+                centred = centred[..., :-1]
+            features = self._features(observation.float(), centred)  # [*B, M, P]
+            advantage = advantage[..., 0].float()
+            if len(batch_shape) >= 2:  # [samples, frames per sample, ...]: trajectories
+                features, advantage = features.flatten(1, -3), advantage.flatten(1, -3)
+            else:  # frames
+                features, advantage = features.unsqueeze(1), advantage.unsqueeze(1)
+            u = torch.einsum("stip,stij->sijp", features, advantage)  # [samples, M, M, P]
+        if self.sum.shape != u.shape[1:]:
+            if self.count.any():
+                raise ValueError(
+                    f"the features changed size: {self.sum.shape[-1]} before, "
+                    f"{u.shape[-1]} now"
+                )
+            self.sum = u.new_zeros(u.shape[1:])
+            self.sum_sq = u.new_zeros(u.shape[1:])
+        keep = (~active).view(-1, 1, 1)  # a frozen agent's rows keep their evidence
+        beta = self.smoothing
+        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + u.sum(0)))
+        self.sum_sq.copy_(torch.where(keep, self.sum_sq, beta * self.sum_sq + u.pow(2).sum(0)))
+        self.count.copy_(torch.where(~active, self.count, beta * self.count + u.shape[0]))
+        self.count_sq.copy_(
+            torch.where(~active, self.count_sq, beta**2 * self.count_sq + u.shape[0])
+        )
+
+    def _features(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
+        if not self.state_conditioned:
+            return centred
+        frames = observation.flatten(0, -3)  # [N, M, obs]
+        standardised = (observation - frames.mean(0)) / frames.std(0).clamp_min(1e-6)
+        basis = torch.cat([torch.ones_like(standardised[..., :1]), standardised], -1)
+        return (centred.unsqueeze(-1) * basis.unsqueeze(-2)).flatten(-2)  # c_i ⊗ [1, o_i]

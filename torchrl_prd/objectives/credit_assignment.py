@@ -462,9 +462,17 @@ class CreditAssignmentLoss(LossModule):
         )
         tensordict = tensordict.clone(False)
         action = self._taken_action(tensordict, probs)
-        _, loss_critic, diagnostics = self._advantage_and_critic_loss(tensordict, action)
-        terms = {"loss_critic": loss_critic, "explained_variance": diagnostics["explained_variance"]}
+        loss_critic, explained = self._critic_only_loss(tensordict, action)
+        terms = {"loss_critic": loss_critic, "explained_variance": explained}
         return self._reduced(terms, tensordict)
+
+    def _critic_only_loss(
+        self, tensordict: TensorDictBase, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critic's loss (unreduced) and explained variance for :meth:`critic_loss`; a
+        subclass whose advantage costs more than its critic loss skips the advantage here."""
+        _, loss_critic, diagnostics = self._advantage_and_critic_loss(tensordict, action)
+        return loss_critic, diagnostics["explained_variance"]
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

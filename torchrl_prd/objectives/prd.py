@@ -348,9 +348,16 @@ class PRDLoss(CreditAssignmentLoss):
     @torch.no_grad()
     def relevance(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The relevance estimator's ``[*B, M, M]`` on ``tensordict``'s steps, with the current
-        critic (detached). An estimator that reads only the attention skips the values."""
+        critic (detached). An estimator that reads only the attention skips the values; one
+        with a running estimate (a ``frozen()`` method, e.g.
+        :class:`~torchrl_prd.modules.relevance.ActionTestRelevance`) is read, not updated."""
         keys = self.tensor_keys
         tensordict = tensordict.clone(False)
+        frozen = getattr(self.relevance_estimator, "frozen", None)
+        if frozen is not None:
+            self._check_observation(tensordict)
+            with frozen():
+                return self._estimate_relevance(tensordict)
         if list(map(unravel_key, self.relevance_estimator.in_keys)) == [
             unravel_key(keys.attention_weight)
         ]:
@@ -381,10 +388,11 @@ class PRDLoss(CreditAssignmentLoss):
 
     def _estimate_relevance(self, outputs: TensorDictBase) -> torch.Tensor:
         """The estimator's relevance on a batch that holds the critic's outputs, detached and
-        checked against the attention's ``[*B, M, M]`` layout."""
+        checked against the ``[*B, M, M]`` layout."""
         keys = self.tensor_keys
         relevance = self.relevance_estimator(outputs.copy()).get(keys.relevance, None)
-        expected = outputs.get(keys.attention_weight).shape
+        observation = outputs.get(keys.observation)
+        expected = observation.shape[:-1] + observation.shape[-2:-1]
         if relevance is None or relevance.shape != expected:
             got = "nothing" if relevance is None else tuple(relevance.shape)
             raise ValueError(
@@ -426,6 +434,13 @@ class PRDLoss(CreditAssignmentLoss):
         loss = distance_loss(value, target.detach(), loss_function=self.loss_critic_type)
         return self.critic_coeff * loss, explained_variance(value, target)
 
+    def _critic_only_loss(self, tensordict, action):
+        # the critic's own steps need neither the gate nor the relevance (nor update it)
+        value, _ = self._critic_values(tensordict)
+        if tensordict.get(self.tensor_keys.value_target, None) is None:
+            self._estimate(tensordict, value)
+        return self.loss_critic(tensordict, value)
+
     @staticmethod
     def value_out_of_range(value: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Fraction of ``V_ij`` outside the batch's range of TD(λ) targets of stream j.
@@ -465,9 +480,10 @@ class PRDLoss(CreditAssignmentLoss):
             relevance = tensordict.get(self.tensor_keys.relevance, None)
             if relevance is None and self.tensor_keys.attention_weight in tensordict.keys(True):
                 outputs = tensordict  # the critic's outputs stored with the advantage
-        if relevance is None:
-            relevance = self._estimate_relevance(outputs)
         pairwise_advantage = tensordict.get(self.tensor_keys.advantage)
+        if relevance is None:  # an estimator may test actions against the advantages
+            outputs.set(self.tensor_keys.advantage, pairwise_advantage)
+            relevance = self._estimate_relevance(outputs)
         advantage, gate = self.agent_advantage(pairwise_advantage.detach(), relevance)
         loss_critic, ev = self.loss_critic(tensordict, value)
         target = tensordict.get(self.tensor_keys.value_target)

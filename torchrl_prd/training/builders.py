@@ -13,6 +13,7 @@ from torchrl.objectives import ClipPPOLoss, LossModule, SoftUpdate, ValueEstimat
 
 from torchrl_prd.envs import make_env
 from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
+from torchrl_prd.modules.relevance import ActionTestRelevance
 from torchrl_prd.objectives import (
     ActorCriticUpdater,
     COMAIndivLoss,
@@ -79,6 +80,17 @@ def make_actor(cfg: DictConfig, env: EnvBase):
     ).to(cfg.device)
 
 
+def make_relevance_estimator(relevance: DictConfig, env: EnvBase):
+    """The PRD family's relevance estimator (``algorithm.relevance``); ``None``: the loss's
+    default, the critic's attention."""
+    if relevance.estimator == "attention":
+        return None
+    options = {k: v for k, v in relevance.items() if k != "estimator"}
+    return ActionTestRelevance(
+        env_dims(env)[0], continuous_actions=has_continuous_actions(env), **options
+    )
+
+
 def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
     """The algorithm's loss with its critic and value estimator (DESIGN §7)."""
     algo = cfg.algorithm
@@ -103,6 +115,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             relative_threshold=algo.relevance_threshold.relative,
             team_reward=algo.team_reward,
             clip_epsilon=algo.clip_epsilon,
+            relevance_estimator=make_relevance_estimator(algo.relevance, env),
             **common,
         )
         # GAE λ for the advantages Â_ij, TD(λ) for the critic's targets

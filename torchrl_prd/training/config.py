@@ -23,6 +23,7 @@ from omegaconf.errors import ConfigKeyError, ValidationError
 
 from torchrl_prd.envs import check_task, TASKS
 from torchrl_prd.modules.prd_critic import NORMALIZERS
+from torchrl_prd.modules.relevance import RELEVANCE_ESTIMATORS
 from torchrl_prd.objectives import PRD_MODES
 from torchrl_prd.precision import PRECISIONS
 from torchrl_prd.training.schema import ALGORITHMS, schema
@@ -38,6 +39,7 @@ class ConfigError(ValueError):
 CHOICES = {
     "algorithm.mode": PRD_MODES,
     "model.prd_critic.normalizer": NORMALIZERS,
+    "algorithm.relevance.estimator": RELEVANCE_ESTIMATORS,
     "optim.precision": PRECISIONS,
 }
 # integers and their least value
@@ -59,6 +61,9 @@ RANGES = {
     "algorithm.relevance_threshold.end": _UNIT,
     "algorithm.relevance_threshold.relative": _UNIT,
     "algorithm.clip_epsilon": ("be in (0, 1)", lambda v: 0 < v < 1),
+    "algorithm.relevance.smoothing": ("be in [0, 1)", lambda v: 0 <= v < 1),
+    "algorithm.relevance.min_action_variance": ("be >= 0", lambda v: v >= 0),
+    "algorithm.relevance.alpha": ("be in (0, 1)", lambda v: 0 < v < 1),
     "algorithm.target_update_tau": ("be in (0, 1]", lambda v: 0 < v <= 1),
     "model.prd_critic.null_floor": ("be in [0, 0.5)", lambda v: 0 <= v < 0.5),
     "optim.actor_lr": _POSITIVE,

@@ -89,6 +89,15 @@ class ThresholdScheduleConfig:
 
 
 @dataclass
+class RelevanceConfig:
+    estimator: str = MISSING  # whose relevance gates the credit: one of RELEVANCE_ESTIMATORS
+    state_conditioned: bool = MISSING  # action_test: c_i ⊗ [1, o_i] (true) or c_i alone
+    smoothing: float = MISSING  # action_test: the per-batch decay β of the evidence
+    min_action_variance: float = MISSING  # action_test: rows of agents below it are frozen
+    alpha: float = MISSING  # action_test: the family-wise level over the M² pairs
+
+
+@dataclass
 class PRDAlgorithmConfig(AlgorithmConfig):
     """The PRD family (``algorithm.loss: prd``): PRDLoss on pairwise GAE advantages."""
 
@@ -100,6 +109,7 @@ class PRDAlgorithmConfig(AlgorithmConfig):
     relevance_threshold: ThresholdScheduleConfig = field(  # ε's schedule and ρ
         default_factory=ThresholdScheduleConfig
     )
+    relevance: RelevanceConfig = field(default_factory=RelevanceConfig)  # the estimator
 
 
 @dataclass

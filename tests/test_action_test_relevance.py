@@ -1,0 +1,213 @@
+"""ActionTestRelevance: a running z-test of the pairwise advantage on each agent's action."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import make_actor, make_batch, PerAgentLogits
+
+from torchrl_prd import ActorCriticUpdater, PRDCritic, PRDLoss
+from torchrl_prd.modules.relevance import ActionTestRelevance
+from torchrl_prd.objectives.relevance import relevant_pairs
+
+A = 3
+# a supplier -> assembler toy: agent 0's action pays streams 0 and 1, agent 1's stream 1,
+# agent 2's stream 2; [i, j]: agent i's action changes stream j
+SUPPLY = torch.tensor([[1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=torch.bool)
+
+
+def toy_batch(n_traj=32, steps=10, effect=1.0, sign_by_observation=False, generator=None):
+    """Uniform random actions; ``Â_ij = effect · Σ_{i influences j} s_i [a_i = 0] + noise``
+    with ``s_i`` = ±1 from agent i's observation (or 1), and the advantage's baseline (noise
+    and a per-step offset) independent of the actions."""
+    g = generator
+    M = SUPPLY.shape[0]
+    action = torch.randint(A, (n_traj, steps, M), generator=g)
+    observation = torch.randn(n_traj, steps, M, 2, generator=g)
+    sign = observation[..., 0].sign() if sign_by_observation else torch.ones(n_traj, steps, M)
+    pays = (action == 0).float() * sign  # [E, T, M(i)]
+    stream = effect * (pays.unsqueeze(-1) * SUPPLY.float()).sum(-2)  # [E, T, M(j)]
+    noise = torch.randn(n_traj, steps, M, generator=g) + torch.randn(1, steps, 1, generator=g)
+    stream = stream + noise
+    advantage = stream.unsqueeze(-2).expand(n_traj, steps, M, M).unsqueeze(-1)
+    probs = torch.full((n_traj, steps, M, A), 1.0 / A)
+    return observation, action, probs, advantage
+
+
+def naive_statistic(batches, beta, state_conditioned):
+    """The running z-statistic by explicit loops over trajectories, pairs and features."""
+    M = SUPPLY.shape[0]
+    sums, sums_sq, count, count_sq = {}, {}, 0.0, 0.0
+    for observation, action, probs, advantage in batches:
+        flat = observation.flatten(0, 1)
+        standardised = (observation - flat.mean(0)) / flat.std(0)
+        n_traj, steps = action.shape[:2]
+        u = {}
+        for e in range(n_traj):
+            for i in range(M):
+                for j in range(M):
+                    total = 0.0
+                    for t in range(steps):
+                        onehot = torch.nn.functional.one_hot(action[e, t, i], A).float()
+                        c = (onehot - probs[e, t, i])[:-1]  # the last column is implied
+                        x = c
+                        if state_conditioned:
+                            phi = torch.cat([torch.ones(1), standardised[e, t, i]])
+                            x = torch.outer(c, phi).flatten()
+                        total = total + x * advantage[e, t, i, j, 0]
+                    u[e, i, j] = total
+        for i in range(M):
+            for j in range(M):
+                stack = torch.stack([u[e, i, j] for e in range(n_traj)])
+                sums[i, j] = beta * sums.get((i, j), 0.0) + stack.sum(0)
+                sums_sq[i, j] = beta * sums_sq.get((i, j), 0.0) + stack.pow(2).sum(0)
+        count = beta * count + n_traj
+        count_sq = beta**2 * count_sq + n_traj  # Σ w² of the trajectories' weights
+    z = torch.zeros(M, M)
+    for (i, j), s in sums.items():
+        mean = s / count
+        var = sums_sq[i, j] / count - mean**2
+        effective = count**2 / count_sq
+        chi2, k = (effective * mean**2 / var).sum(), s.numel()
+        z[i, j] = ((chi2 / k) ** (1 / 3) - 1 + 2 / (9 * k)) / (2 / (9 * k)) ** 0.5
+    return z
+
+
+@pytest.mark.parametrize("state_conditioned", [False, True])
+def test_the_statistic_matches_a_naive_loop(state_conditioned):
+    g = torch.Generator().manual_seed(0)
+    batches = [toy_batch(6, 4, generator=g) for _ in range(3)]
+    estimator = ActionTestRelevance(3, state_conditioned=state_conditioned, smoothing=0.7)
+    for batch in batches:
+        estimator.update(*batch)
+    expected = naive_statistic(batches, 0.7, state_conditioned)
+    torch.testing.assert_close(estimator.statistic(), expected, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("state_conditioned", [False, True])
+def test_it_finds_the_supplier_and_not_the_reverse(state_conditioned):
+    """Asymmetric: agent 0's action moves stream 1, agent 1's does not move stream 0."""
+    g = torch.Generator().manual_seed(1)
+    estimator = ActionTestRelevance(3, state_conditioned=state_conditioned)
+    for _ in range(5):
+        estimator.update(*toy_batch(generator=g, effect=1.0))
+    relevance = estimator.significance()
+    assert (relevance[SUPPLY] > 0.9).all(), relevance
+    assert relevance[1, 0] < 0.5, relevance  # the reverse of the supply edge
+    assert (relevance[~SUPPLY] > 0.5).sum() <= 1, relevance  # the level is family-wise 5 %
+
+
+def test_state_conditioning_finds_an_effect_whose_sign_depends_on_the_state():
+    """a_i = 0 helps stream j in half the states and hurts it in the other half: the mean
+    policy-gradient term is zero, the state-conditioned test still finds every pair."""
+    g = torch.Generator().manual_seed(2)
+    marginal = ActionTestRelevance(3, state_conditioned=False)
+    conditioned = ActionTestRelevance(3, state_conditioned=True)
+    for _ in range(5):
+        batch = toy_batch(generator=g, effect=1.0, sign_by_observation=True)
+        marginal.update(*batch)
+        conditioned.update(*batch)
+    conditioned, marginal = conditioned.significance(), marginal.significance()
+    assert (conditioned[SUPPLY] > 0.9).all(), conditioned
+    assert (conditioned[~SUPPLY] > 0.5).sum() <= 1, conditioned
+    assert (marginal[SUPPLY] > 0.5).sum() <= 1, marginal
+
+
+def test_without_influence_few_pairs_pass():
+    """No action pays anything: over 20 toy runs of 9 pairs, the Bonferroni level (5 %) keeps
+    the share of runs with a false pair small."""
+    g = torch.Generator().manual_seed(5)
+    runs_with_a_false_pair = 0
+    for _ in range(20):
+        estimator = ActionTestRelevance(3, state_conditioned=False)
+        for _ in range(3):
+            estimator.update(*toy_batch(generator=g, effect=0.0))
+        runs_with_a_false_pair += int((estimator.significance() > 0.5).any())
+    assert runs_with_a_false_pair <= 3
+
+
+def test_a_stream_without_an_established_influencer_keeps_every_agent():
+    """Relevance s_ij + 1 − max_k s_kj: streams 0 and 2 have an influencer (agents 0 and 2),
+    stream 1 none yet, so every agent keeps stream 1 (Shared-AC's credit) and PRD's relative
+    rule reads the significance in the other two."""
+    estimator = ActionTestRelevance(3)
+    significance = torch.tensor([[0.99, 0.05, 0.02], [0.30, 0.10, 0.01], [0.01, 0.02, 0.98]])
+    estimator.significance = lambda: significance  # as if measured
+    estimator.count.fill_(1.0)
+    relevance = estimator.relevance()
+    torch.testing.assert_close(relevance[:, 1], significance[:, 1] + 0.90)
+    torch.testing.assert_close(relevance[:, 0], significance[:, 0] + 0.01)
+    kept = relevant_pairs(relevance, 0.01, 0.2)
+    assert torch.equal(kept, torch.tensor([[True, True, False], [True, True, False],
+                                           [False, True, True]]))
+
+
+def test_a_near_deterministic_agent_keeps_its_rows():
+    g = torch.Generator().manual_seed(3)
+    estimator = ActionTestRelevance(3, min_action_variance=0.05)
+    for _ in range(3):
+        estimator.update(*toy_batch(generator=g, effect=0.5))
+    before = estimator.statistic().clone()
+    observation, action, probs, advantage = toy_batch(generator=g, effect=0.0)
+    probs = probs.clone()
+    probs[..., 0, :] = torch.nn.functional.one_hot(action[..., 0], A).float()  # agent 0 decided
+    estimator.update(observation, action, probs, advantage)
+    after = estimator.statistic()
+    torch.testing.assert_close(after[0], before[0])  # frozen: its evidence is kept
+    assert not torch.equal(after[1:], before[1:])
+
+
+def test_before_any_batch_every_pair_is_relevant_and_flat_batches_work():
+    estimator = ActionTestRelevance(3)
+    assert torch.equal(estimator.relevance(), torch.ones(3, 3))
+    observation, action, probs, advantage = toy_batch(8, 5)
+    estimator.update(
+        observation.flatten(0, 1), action.flatten(0, 1), probs.flatten(0, 1),
+        advantage.flatten(0, 1),
+    )
+    assert estimator.count[0] == 40  # one sample per frame
+    with pytest.raises(ValueError, match="pairwise advantage"):
+        estimator.update(observation, action, probs, advantage[..., 0, :])
+
+
+def test_the_state_survives_a_checkpoint():
+    estimator = ActionTestRelevance(3)
+    estimator.update(*toy_batch(generator=torch.Generator().manual_seed(4)))
+    restored = ActionTestRelevance(3)
+    restored.load_state_dict(estimator.state_dict())
+    torch.testing.assert_close(restored.relevance(), estimator.relevance())
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"smoothing": 1.0}, "smoothing"),
+        ({"min_action_variance": -1.0}, "min_action_variance"),
+        ({"alpha": 0.0}, "alpha"),
+    ],
+)
+def test_bad_options_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ActionTestRelevance(3, **kwargs)
+
+
+def test_in_the_loss_it_learns_once_per_joint_step_and_reading_it_does_not_update():
+    """The joint step folds the batch in once; the critic-only steps and the loss's
+    relevance()/relevant_set() (metrics, analysis) read it; the gate follows it."""
+    torch.manual_seed(0)
+    M, OBS = 3, 4
+    critic = PRDCritic(M, OBS, A, embed_dim=8)
+    estimator = ActionTestRelevance(M)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), critic, relevance_estimator=estimator)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
+    td = make_batch((4, 6), M, OBS, A)
+    updater = ActorCriticUpdater(loss, critic_minibatch_episodes=1)
+    updater(td)
+    assert torch.equal(estimator.count, torch.full((M,), 4.0))  # 4 trajectories, once
+    relevance = loss.relevance(td)
+    assert relevance.shape == (4, 6, M, M)
+    torch.testing.assert_close(relevance, estimator.relevance().expand(4, 6, M, M))
+    loss.relevant_set(td)
+    assert torch.equal(estimator.count, torch.full((M,), 4.0))
+    expected = relevant_pairs(estimator.relevance(), loss.relevance_threshold,
+                              loss.relative_threshold)
+    assert torch.equal(loss.relevant_set(td), expected.expand(4, 6, M, M))
