@@ -40,6 +40,9 @@ def grade(run_dir, envs: int, horizon: int, tolerance: float, seed: int,
     if not isinstance(run.loss, PRDLoss):
         raise SystemExit(f"{run_dir}: not a PRD-family run ({type(run.loss).__name__})")
     cfg = run.cfg
+    if max(branch_steps) >= cfg.task.max_steps:
+        raise SystemExit(f"{run_dir}: --branch-steps must be below its episodes' "
+                         f"{cfg.task.max_steps} steps, got {max(branch_steps)}")
     env = make_task_env(cfg, num_envs=envs, seed=seed)
     structural = influence_graph(env)
     with set_exploration_type(ExplorationType.RANDOM):

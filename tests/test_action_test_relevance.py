@@ -65,8 +65,8 @@ def naive_statistic(batches, beta, state_conditioned):
     z = torch.zeros(M, M)
     for (i, j), s in sums.items():
         mean = s / count
-        var = sums_sq[i, j] / count - mean**2
         effective = count**2 / count_sq
+        var = (sums_sq[i, j] / count - mean**2) * effective / (effective - 1)
         chi2, k = (effective * mean**2 / var).sum(), s.numel()
         z[i, j] = ((chi2 / k) ** (1 / 3) - 1 + 2 / (9 * k)) / (2 / (9 * k)) ** 0.5
     return z
@@ -112,17 +112,34 @@ def test_state_conditioning_finds_an_effect_whose_sign_depends_on_the_state():
     assert (marginal[SUPPLY] > 0.5).sum() <= 1, marginal
 
 
-def test_without_influence_few_pairs_pass():
-    """No action pays anything: over 20 toy runs of 9 pairs, the Bonferroni level (5 %) keeps
-    the share of runs with a false pair small."""
+@pytest.mark.parametrize("state_conditioned", [False, True])
+def test_without_influence_few_pairs_pass(state_conditioned):
+    """No action pays anything, and one observation dim is constant (like an agent's id): over
+    20 toy runs of 9 pairs, the Bonferroni level (5 % family-wise) keeps the share of runs with
+    a false pair small."""
     g = torch.Generator().manual_seed(5)
     runs_with_a_false_pair = 0
     for _ in range(20):
-        estimator = ActionTestRelevance(3, state_conditioned=False)
+        estimator = ActionTestRelevance(3, state_conditioned=state_conditioned)
         for _ in range(3):
-            estimator.update(*toy_batch(generator=g, effect=0.0))
+            observation, action, probs, advantage = toy_batch(generator=g, effect=0.0)
+            observation = torch.cat([observation, torch.full_like(observation[..., :1], 0.7)], -1)
+            estimator.update(observation, action, probs, advantage)
         runs_with_a_false_pair += int((estimator.significance() > 0.5).any())
     assert runs_with_a_false_pair <= 3
+
+
+def test_an_agent_frozen_from_its_first_batch_has_no_evidence_and_breaks_nothing():
+    g = torch.Generator().manual_seed(6)
+    estimator = ActionTestRelevance(3)
+    observation, action, probs, advantage = toy_batch(generator=g, effect=1.0)
+    probs = probs.clone()
+    probs[..., 1, :] = torch.nn.functional.one_hot(action[..., 1], A).float()  # decided
+    estimator.update(observation, action, probs, advantage)
+    assert estimator.count[1] == 0 and estimator.count[0] > 0
+    assert torch.isneginf(estimator.statistic()[1]).all()
+    relevance = estimator.relevance()
+    assert torch.isfinite(relevance).all() and (relevance[1] >= 0).all()
 
 
 def test_a_stream_without_an_established_influencer_keeps_every_agent():
@@ -153,7 +170,7 @@ def test_a_near_deterministic_agent_keeps_its_rows():
     estimator.update(observation, action, probs, advantage)
     after = estimator.statistic()
     torch.testing.assert_close(after[0], before[0])  # frozen: its evidence is kept
-    assert not torch.equal(after[1:], before[1:])
+    assert estimator.count[0] < estimator.count[1] == estimator.count[2]  # the others learn
 
 
 def test_before_any_batch_every_pair_is_relevant_and_flat_batches_work():
@@ -211,3 +228,26 @@ def test_in_the_loss_it_learns_once_per_joint_step_and_reading_it_does_not_updat
     expected = relevant_pairs(estimator.relevance(), loss.relevance_threshold,
                               loss.relative_threshold)
     assert torch.equal(loss.relevant_set(td), expected.expand(4, 6, M, M))
+
+
+def test_a_precomputed_advantage_is_folded_in_once_not_per_minibatch():
+    """compute_advantage folds the batch in; the loss calls on its minibatches and epochs
+    (the advantage they carry) only read the estimate; update_relevance=False reads too."""
+    torch.manual_seed(0)
+    M, OBS = 3, 4
+    estimator = ActionTestRelevance(M)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8),
+                   relevance_estimator=estimator)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
+    td = make_batch((4, 6), M, OBS, A)
+    loss.compute_advantage(td, update_relevance=False)
+    assert estimator.count.sum() == 0
+    data = loss.compute_advantage(td)
+    assert torch.equal(estimator.count, torch.full((M,), 4.0))
+    frames = data.reshape(-1)
+    for _ in range(2):  # epochs
+        for index in torch.randperm(frames.shape[0]).tensor_split(3):  # minibatches
+            loss(frames[index])
+    # TorchRL's pattern: the value estimator's advantage (with the attention), no relevance
+    loss(data.exclude(loss.tensor_keys.relevance))
+    assert torch.equal(estimator.count, torch.full((M,), 4.0))

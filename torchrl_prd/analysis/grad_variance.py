@@ -131,7 +131,7 @@ def per_episode_policy_gradients(
     if data.batch_dims != 2:
         raise ValueError(f"data must be [E, T] (episodes x time), got {tuple(data.shape)}")
     if data.get(loss.tensor_keys.advantage, None) is None:
-        data = loss.compute_advantage(data)
+        data = loss.compute_advantage(data, update_relevance=False)
     if gate is None:
         gate = loss.credit_gate(data.get(loss.tensor_keys.relevance))
     advantage = gated_advantage(data.get(loss.tensor_keys.advantage), gate)
@@ -220,7 +220,7 @@ def policy_gradient_variance(
         loss.relevance_threshold if relevance_threshold is None else relevance_threshold
     )
     # advantages do not depend on the mode: compute them once, shared by every mode
-    data = loss.compute_advantage(data)
+    data = loss.compute_advantage(data, update_relevance=False)
     steps = _first_episode_mask(data, loss.tensor_keys.done)
     weight = data.get(loss.tensor_keys.relevance)
     results = {}

@@ -42,7 +42,8 @@ def behavioural_influence(
     group: str = "agents",
 ) -> torch.Tensor:
     """``I_ij`` ``[M, M]`` (module docstring) from ``env.batch_size`` states at each step of
-    ``branch_steps`` (steps of an episode the policy plays from a reset).
+    ``branch_steps`` (steps of an episode the policy plays from a reset; a branch collects
+    no reward after its episode ends).
 
     Args:
         env: a vectorised env with batch size ``[N]`` whose state ``copy.deepcopy`` copies
@@ -60,9 +61,10 @@ def behavioural_influence(
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     action_key = (group, "action")
     n_actions = env.full_action_spec[action_key].space.n
-    with torch.random.fork_rng(devices=[]):  # the caller's RNG is left as it was
+    devices = [env.device] if env.device is not None and env.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):  # the caller's RNG is left as it was
         torch.manual_seed(seed)
-        env.set_seed(seed)
+        env.set_seed(seed)  # (the env itself is reset: it is the caller's no more)
         return _influence(env, policy, branch_steps, horizon, gamma, seed, group, n_actions)
 
 
@@ -74,6 +76,11 @@ def _influence(env, policy, branch_steps, horizon, gamma, seed, group, n_actions
     for branch_at in branch_steps:
         while step < branch_at:
             td = env.step(policy(td))
+            if td["next", "done"].any():
+                raise ValueError(
+                    f"an episode ended at step {step + 1}, before the branch at {branch_at}: "
+                    "branch_steps must lie inside the episodes"
+                )
             td = td["next"].exclude("reward", (group, "reward"))
             step += 1
         joint = policy(td.clone())[action_key]  # the policy's actions at the branch point
@@ -95,11 +102,14 @@ def _branch_return(env, td, joint, agent, action, horizon, gamma, seed, policy, 
     current[group, "action"] = first
     torch.manual_seed(seed + 1)  # the same continuation noise in every branch
     total, discount = 0.0, 1.0
+    running = torch.ones(td.batch_size, dtype=torch.bool, device=td.device)  # [N]
     for t in range(horizon):
         if t > 0:
             current = policy(current)
         out = branch.step(current)
-        total = total + discount * out["next", group, "reward"][..., 0]
+        reward = out["next", group, "reward"][..., 0]  # [N, M]
+        total = total + discount * reward * running.unsqueeze(-1)  # nothing after an end
+        running = running & ~out["next", "done"].reshape(running.shape)
         discount *= gamma
         current = out["next"].exclude("reward", (group, "reward"))
     return total  # [N, M]

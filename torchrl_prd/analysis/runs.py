@@ -311,7 +311,9 @@ def attention_weights(
     with set_exploration_type(ExplorationType.RANDOM):
         data = env.rollout(steps or cfg.task.max_steps, restored.actor, break_when_any_done=False)
     # the value estimator runs the critic on every step and leaves w_ij in the batch
-    weight = loss.compute_advantage(data).get(loss.tensor_keys.attention_weight)
+    weight = loss.compute_advantage(data, update_relevance=False).get(
+        loss.tensor_keys.attention_weight
+    )
     n_agents = weight.shape[-1]
     mean = weight.reshape(-1, n_agents, n_agents).mean(0).cpu()
     return mean, influence_graph(env).cpu(), float(loss.relevance_threshold)

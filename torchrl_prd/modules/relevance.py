@@ -162,7 +162,8 @@ class ActionTestRelevance(TensorDictModuleBase):
         self.continuous_actions = bool(continuous_actions)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
-        self.critical_z = float(torch.special.ndtri(torch.tensor(1 - alpha / n_agents**2)))
+        level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
+        self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²), no 1 − tiny
         self.in_keys = [
             observation_key or (group, "observation"),
             action_key or (group, "action"),
@@ -191,7 +192,8 @@ class ActionTestRelevance(TensorDictModuleBase):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in ("sum", "sum_sq"):  # sized by the first batch: take the saved size
             if prefix + name in state_dict:
-                setattr(self, name, torch.empty_like(state_dict[prefix + name]))
+                saved = state_dict[prefix + name]
+                setattr(self, name, saved.new_empty(saved.shape, device=self.count.device))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -202,6 +204,9 @@ class ActionTestRelevance(TensorDictModuleBase):
                 f"{observation_key!r} has {observation.shape[-2]} agents "
                 f"{tuple(observation.shape)}, this estimator was built for {self.n_agents}"
             )
+        # the batch is gated by the evidence of the batches before it: a gate chosen on this
+        # batch's own c_i Â_ij would select the very gradient terms it multiplies
+        relevance = self.relevance().to(observation.device)
         if not self._frozen:
             self.update(
                 observation,
@@ -210,24 +215,32 @@ class ActionTestRelevance(TensorDictModuleBase):
                 tensordict.get(advantage_key),
             )
         shape = observation.shape[:-2] + (self.n_agents, self.n_agents)
-        tensordict.set(self.out_keys[0], self.relevance().to(observation.device).expand(shape))
+        tensordict.set(self.out_keys[0], relevance.expand(shape))
         return tensordict
 
     def statistic(self) -> torch.Tensor:
-        """The standardised chi-square ``z_ij`` ``[M, M]`` of the evidence so far (``nan``
-        before any batch)."""
+        """The standardised chi-square ``z_ij`` ``[M, M]`` of the evidence so far: ``nan``
+        before any batch, ``−inf`` for an agent without evidence yet (frozen from its first
+        batch, or fewer than ``2k`` effective samples for its ``k`` informative features)."""
         if not self.count.any():
             return torch.full((self.n_agents, self.n_agents), float("nan"))
-        count = self.count.view(-1, 1, 1)
-        mean = self.sum / count
-        var = (self.sum_sq / count - mean**2).clamp_min(1e-12)
+        count = self.count.clamp_min(1e-12).view(-1, 1, 1)
         # a weighted mean's variance is var Σw² / (Σw)²: n_eff = (Σw)² / Σw² samples
-        effective = (self.count**2 / self.count_sq.clamp_min(1e-12)).view(-1, 1, 1)
-        k = self.sum.shape[-1]
-        chi2 = (effective * mean**2 / var).sum(-1)
+        effective = self.count**2 / self.count_sq.clamp_min(1e-12)
+        n_eff = effective.view(-1, 1, 1)
+        mean = self.sum / count
+        # the weighted variance, unbiased for n_eff samples
+        var = (self.sum_sq / count - mean**2) * n_eff / (n_eff - 1).clamp_min(1e-12)
+        # a feature that never varies (a constant observation) carries no evidence: not in k
+        informative = var > 1e-8 * var.amax(-1, keepdim=True).clamp_min(1e-30)
+        k = informative.sum(-1).double()
+        chi2 = torch.where(informative, n_eff * mean**2 / var.clamp_min(1e-30), 0.0).sum(-1)
         # Wilson-Hilferty: (χ²/k)^(1/3) is near normal, which a plain (χ² − k)/√(2k) is not
         # in the tail a Bonferroni level reads when k is small
-        return ((chi2 / k) ** (1 / 3) - (1 - 2 / (9 * k))) / (2 / (9 * k)) ** 0.5
+        k = k.clamp_min(1)
+        z = ((chi2.double() / k) ** (1 / 3) - (1 - 2 / (9 * k))) / (2 / (9 * k)) ** 0.5
+        enough = (effective.view(-1, 1) >= 2 * k) & (self.count.view(-1, 1) > 0)
+        return torch.where(enough & informative.any(-1), z, float("-inf")).float()
 
     def relevance(self) -> torch.Tensor:
         """``s_ij + 1 − max_k s_kj`` with ``s = σ(z − z*)``, ``[M, M]``; all ones before any
@@ -298,6 +311,8 @@ class ActionTestRelevance(TensorDictModuleBase):
         if not self.state_conditioned:
             return centred
         frames = observation.flatten(0, -3)  # [N, M, obs]
-        standardised = (observation - frames.mean(0)) / frames.std(0).clamp_min(1e-6)
+        mean, std = frames.mean(0), frames.std(0)
+        varies = std > 1e-6 * mean.abs().clamp_min(1.0)  # a constant dim is not a feature
+        standardised = torch.where(varies, (observation - mean) / std.clamp_min(1e-12), 0.0)
         basis = torch.cat([torch.ones_like(standardised[..., :1]), standardised], -1)
         return (centred.unsqueeze(-1) * basis.unsqueeze(-2)).flatten(-2)  # c_i ⊗ [1, o_i]

@@ -10,6 +10,8 @@ see :func:`credit_gate`; :class:`PRDLoss` trains with it.
 """
 from __future__ import annotations
 
+import contextlib
+
 from dataclasses import dataclass
 
 import torch
@@ -317,19 +319,23 @@ class PRDLoss(CreditAssignmentLoss):
         return gated_advantage(pairwise_advantage, gate), gate
 
     @torch.no_grad()
-    def compute_advantage(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def compute_advantage(
+        self, tensordict: TensorDictBase, *, update_relevance: bool = True
+    ) -> TensorDictBase:
         """A shallow copy of ``tensordict`` with pairwise advantages, targets, the critic's
         outputs and the relevance.
 
         :meth:`forward` reuses an advantage it finds, and the relevance that came with it, so
         several epochs on one batch (PPO style) keep the credit of the critic that was current
-        at collection.
+        at collection. ``update_relevance=False`` reads a relevance estimator with a running
+        estimate (a ``frozen()`` method) without folding this batch in: for analysis.
         """
         tensordict = tensordict.clone(False)
         self._check_inputs(tensordict)
         self._write_probs(tensordict)
         self._estimate(tensordict)  # writes the critic's outputs too
-        tensordict.set(self.tensor_keys.relevance, self._estimate_relevance(tensordict))
+        relevance = self._estimate_relevance(tensordict, update=update_relevance)
+        tensordict.set(self.tensor_keys.relevance, relevance)
         return tensordict
 
     @torch.no_grad()
@@ -353,11 +359,9 @@ class PRDLoss(CreditAssignmentLoss):
         :class:`~torchrl_prd.modules.relevance.ActionTestRelevance`) is read, not updated."""
         keys = self.tensor_keys
         tensordict = tensordict.clone(False)
-        frozen = getattr(self.relevance_estimator, "frozen", None)
-        if frozen is not None:
+        if hasattr(self.relevance_estimator, "frozen"):
             self._check_observation(tensordict)
-            with frozen():
-                return self._estimate_relevance(tensordict)
+            return self._estimate_relevance(tensordict, update=False)
         if list(map(unravel_key, self.relevance_estimator.in_keys)) == [
             unravel_key(keys.attention_weight)
         ]:
@@ -386,11 +390,14 @@ class PRDLoss(CreditAssignmentLoss):
         threshold = self.relevance_threshold if threshold is None else threshold
         return relevant_pairs(self.relevance(tensordict), threshold, self.relative_threshold)
 
-    def _estimate_relevance(self, outputs: TensorDictBase) -> torch.Tensor:
+    def _estimate_relevance(self, outputs: TensorDictBase, update: bool = True) -> torch.Tensor:
         """The estimator's relevance on a batch that holds the critic's outputs, detached and
-        checked against the ``[*B, M, M]`` layout."""
+        checked against the ``[*B, M, M]`` layout; ``update=False`` reads an estimator with a
+        running estimate (``frozen()``) without folding the batch in."""
         keys = self.tensor_keys
-        relevance = self.relevance_estimator(outputs.copy()).get(keys.relevance, None)
+        frozen = getattr(self.relevance_estimator, "frozen", None)
+        with frozen() if frozen is not None and not update else contextlib.nullcontext():
+            relevance = self.relevance_estimator(outputs.copy()).get(keys.relevance, None)
         observation = outputs.get(keys.observation)
         expected = observation.shape[:-1] + observation.shape[-2:-1]
         if relevance is None or relevance.shape != expected:
@@ -474,7 +481,8 @@ class PRDLoss(CreditAssignmentLoss):
         # one critic pass serves the critic loss and, detached, the advantages and relevance
         value, outputs = self._critic_values(tensordict)
         relevance = None
-        if tensordict.get(self.tensor_keys.advantage, None) is None:
+        precomputed = tensordict.get(self.tensor_keys.advantage, None) is not None
+        if not precomputed:
             self._estimate(tensordict, value)
         else:  # precomputed (e.g. PPO epochs): keep the gate that came with the advantage
             relevance = tensordict.get(self.tensor_keys.relevance, None)
@@ -483,7 +491,9 @@ class PRDLoss(CreditAssignmentLoss):
         pairwise_advantage = tensordict.get(self.tensor_keys.advantage)
         if relevance is None:  # an estimator may test actions against the advantages
             outputs.set(self.tensor_keys.advantage, pairwise_advantage)
-            relevance = self._estimate_relevance(outputs)
+            # a precomputed advantage comes back every minibatch and epoch: fold it in once,
+            # where it was computed (compute_advantage), not here
+            relevance = self._estimate_relevance(outputs, update=not precomputed)
         advantage, gate = self.agent_advantage(pairwise_advantage.detach(), relevance)
         loss_critic, ev = self.loss_critic(tensordict, value)
         target = tensordict.get(self.tensor_keys.value_target)
