@@ -32,7 +32,7 @@ def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 def test_every_algorithm_trains_from_the_command_line(tmp_path):
     assert {"prd_ac", "shared_ac", "greedy_ac", "shared_ac_mc", "global_gae", "coma",
-            "coma_indiv", "prd_soft_ac", "prd_ppo"} <= set(ALGORITHMS)
+            "coma_indiv", "prd_soft_ac", "prd_ppo", "prd_ac_action"} <= set(ALGORITHMS)
     sweep = tmp_path / "sweep"
     proc = run_script(
         "-m", f"algorithm={','.join(ALGORITHMS)}", "+task=collision_v1", *TINY,

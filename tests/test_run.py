@@ -7,6 +7,7 @@ from conftest import tiny_config
 from omegaconf import OmegaConf
 
 from torchrl_prd.objectives import relevant_pairs
+from torchrl_prd.objectives.relevance import attention_recovery
 from torchrl_prd.training import (
     build,
     CheckpointError,
@@ -49,6 +50,20 @@ def test_the_relative_threshold_reaches_the_loss_and_the_logged_sets(tmp_path):
     assert logged["train/relevance/set_size"] == pytest.approx(
         expected.float().sum(-1).mean().item())
     assert restore(run.save(tmp_path / "last.pt")).loss.relative_threshold == 0.95
+
+
+def test_an_action_test_run_logs_its_evidence_beside_the_gates_relevance():
+    run = build(tiny_config("algorithm.relevance.estimator=action_test"))
+    for data in collect(run, 2):
+        run.update(data)
+    M = data["agents", "observation"].shape[-2]
+    graph = torch.eye(M, dtype=torch.bool)
+    logged = relevance_metrics(run.loss, data, graph)
+    evidence = run.loss.relevance_estimator.significance()
+    assert logged["train/relevance/evidence_auc"] == pytest.approx(
+        attention_recovery(evidence.unsqueeze(0), graph)["influence_auc"])
+    assert "train/relevance/evidence_auc" not in relevance_metrics(
+        build(tiny_config()).loss, data, graph)
 
 
 @pytest.mark.parametrize("algorithm", ["coma", "coma_indiv"])  # their target critics

@@ -64,8 +64,10 @@ def relevance_metrics(
     Set size (mean |R_i|) and precision/recall of the sets the loss's gate uses (its ε and ρ,
     :func:`~torchrl_prd.objectives.relevant_pairs`), plus the threshold-free attention mass on
     true influencers, top-1 accuracy, influence AUC and the agent mass of uninfluenced streams
-    (:func:`~torchrl_prd.analysis.attention_recovery`). The critic runs at the
-    training's ``precision`` (its weights come out fp32 either way).
+    (:func:`~torchrl_prd.analysis.attention_recovery`); with
+    :class:`~torchrl_prd.ActionTestRelevance`, ``evidence_auc``: the AUC of its significance
+    ``s_ij``, before the fallback that lifts streams without an established influencer. The
+    critic runs at the training's ``precision`` (its weights come out fp32 either way).
     """
     with autocast(precision, data_device(data)):
         weight = loss.relevance(data)
@@ -77,6 +79,10 @@ def relevance_metrics(
         "train/relevance/recall": recall,
     }
     recovery = attention_recovery(weight, influence)
+    significance = getattr(loss.relevance_estimator, "significance", None)
+    if significance is not None:  # ActionTestRelevance: the evidence behind the relevance
+        evidence = attention_recovery(significance().unsqueeze(0), influence)
+        recovery["evidence_auc"] = evidence["influence_auc"]
     # a statistic over an empty set of streams (e.g. no uninfluenced stream) is not logged
     metrics.update(
         {f"train/relevance/{name}": v for name, v in recovery.items() if not math.isnan(v)}
