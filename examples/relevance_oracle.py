@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+from pathlib import Path
 
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -35,7 +36,7 @@ COLUMNS = ["run", "task", "algorithm", "seed", "structural_edges", "oracle_edges
 
 
 def grade(run_dir, envs: int, horizon: int, tolerance: float, seed: int,
-          branch_steps: tuple[int, ...]) -> dict:
+          branch_steps: tuple[int, ...], save: str | None = None) -> dict:
     run = restore(run_dir)
     if not isinstance(run.loss, PRDLoss):
         raise SystemExit(f"{run_dir}: not a PRD-family run ({type(run.loss).__name__})")
@@ -53,6 +54,10 @@ def grade(run_dir, envs: int, horizon: int, tolerance: float, seed: int,
     significance = getattr(run.loss.relevance_estimator, "significance", None)
     evidence = significance().unsqueeze(0) if significance is not None else None
     graph = behavioural_graph(oracle, tolerance)
+    if save is not None:  # everything the grades read, to re-grade at other tolerances
+        name = f"{cfg.task.name}_{cfg.algorithm.name}_seed{cfg.seed}.pt"
+        torch.save({"influence": oracle, "structural": structural, "relevance": relevance[0, 0],
+                    "evidence": None if evidence is None else evidence[0]}, Path(save) / name)
 
     def auc(score, truth):
         return float("nan") if score is None else attention_recovery(score, truth)["influence_auc"]
@@ -78,9 +83,12 @@ def main(argv=None) -> None:
     parser.add_argument("--tolerance", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=123)
     parser.add_argument("--csv", help="write the rows here")
+    parser.add_argument("--save", help="a folder: each run's I_ij, graphs and relevance (.pt)")
     args = parser.parse_args(argv)
+    if args.save:
+        Path(args.save).mkdir(parents=True, exist_ok=True)
     rows = [grade(run.path, args.envs, args.horizon, args.tolerance, args.seed,
-                  tuple(args.branch_steps)) for run in find_runs(args.runs)]
+                  tuple(args.branch_steps), args.save) for run in find_runs(args.runs)]
     print(" ".join(f"{c:>12}" for c in COLUMNS[1:]))
     for row in rows:
         print(" ".join(f"{row[c]:>12.3f}" if isinstance(row[c], float) else f"{row[c]!s:>12}"

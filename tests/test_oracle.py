@@ -54,8 +54,10 @@ def test_the_example_grades_a_trained_runs_relevance(train, tmp_path, monkeypatc
     OmegaConf.save(cfg, tmp_path / ".hydra" / "config.yaml")  # as Hydra writes it
     oracle = load_example("relevance_oracle")
     oracle.main([str(tmp_path), "--envs", "2", "--branch-steps", "1", "--horizon", "2",
-                 "--csv", str(tmp_path / "oracle.csv")])
+                 "--csv", str(tmp_path / "oracle.csv"), "--save", str(tmp_path / "saved")])
     rows = list(csv.DictReader((tmp_path / "oracle.csv").read_text().splitlines()))
     assert len(rows) == 1 and rows[0]["task"] == "paired_agents"
     assert int(rows[0]["structural_edges"]) == 2
     assert "evidence_auc_vs_structural" in capsys.readouterr().out
+    (saved,) = (tmp_path / "saved").iterdir()
+    assert torch.load(saved)["influence"].shape == (2, 2)
