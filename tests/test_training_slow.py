@@ -61,3 +61,17 @@ def test_embedded_default_climbs_as_the_readme_says_and_holds(train, tmp_path, m
     smoothed = np.convolve(reward, np.ones(15) / 15, mode="valid")
     drawdown = np.maximum.accumulate(smoothed) - smoothed  # below the best so far
     assert drawdown.max() <= 0.6, f"the curve fell by {drawdown.max():.2f} after rising"
+
+
+def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatch):
+    """3 840 episodes on factory (M = 9) with ActionTestRelevance (algorithm=prd_ac_action):
+    the evidence ranks every supplier of an assembler above every other pair, where the
+    attention's AUC is 0.47-0.88. Seeds 0-4 ended at evidence AUC 0.95-1.00, seed 0 at 1.00
+    (docs/results.md, relevance that tests actions)."""
+    monkeypatch.chdir(tmp_path)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("prd_ac", overrides=["+task=factory", "algorithm=prd_ac_action",
+                                            *CPU_SCALE])
+    train(cfg)
+    assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
+    assert final_mean(tmp_path, "train/relevance/recall") >= 0.9
