@@ -11,9 +11,9 @@ here.
 
 - :class:`AttentionRelevance`, the default, is the paper's: the critic's attention ``w_ij``.
   It reads states: whose state predicts stream j, not whose action moves it.
-- :class:`ActionTestRelevance` tests actions: a held-out regression of the pairwise advantage
-  ``Â_ij`` on agent i's centred action, a randomised experiment because decentralised actions
-  are drawn independently given the state.
+- :class:`ActionTestRelevance` tests actions: a running z-test of the pairwise advantage
+  ``Â_ij`` against agent i's centred action, a randomised experiment because decentralised
+  actions are drawn independently given the state.
 
 An estimator that learns across batches keeps a running estimate (like TorchRL's ``VecNorm``):
 its forward updates it, and inside :meth:`ActionTestRelevance.frozen` it only reads it, which

@@ -11,7 +11,6 @@ see :func:`credit_gate`; :class:`PRDLoss` trains with it.
 from __future__ import annotations
 
 import contextlib
-
 from dataclasses import dataclass
 
 import torch
