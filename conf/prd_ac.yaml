@@ -62,6 +62,9 @@ checkpoint:
   interval: 50            # every N iterations (0: only at the end)
   dir: checkpoints
 
+distributed:              # torchrun --nproc-per-node N examples/prd_ac.py ...: N ranks share each
+  timeout_s: 300          # batch (training/distributed.py); a collective waiting longer fails
+
 resume: null              # a checkpoint (or run directory) to continue, in its own run directory
 progress_bar: true
 

@@ -105,6 +105,10 @@ class ActionTestRelevance(TensorDictModuleBase):
     ``min_action_variance``, so a converged policy keeps the pairs it learned from. Before any
     batch every pair is relevant (all ones).
 
+    In data-parallel training (:class:`~torchrl_prd.distributed.DataParallel`) the batch is
+    every rank's: the sums, the observations' standardisation and the action variance are
+    summed over ranks through ``sum_over_ranks``, so every rank keeps the same estimate.
+
     Cost per batch: O(frames · M² · P) for the trajectories' sums, ``P = (A − 1)(1 + obs)``
     (``A − 1`` without state features; ``D`` for D-dim continuous actions); memory
     O(trajectories · M² · P) for one batch and O(M² · P) across batches.
@@ -178,6 +182,8 @@ class ActionTestRelevance(TensorDictModuleBase):
         self.register_buffer("sum", torch.zeros(0))
         self.register_buffer("sum_sq", torch.zeros(0))
         self._frozen = False
+        # set by DataParallel: a batch statistic's sum over the ranks; None: this batch alone
+        self.sum_over_ranks = None
 
     @contextlib.contextmanager
     def frozen(self):
@@ -279,7 +285,7 @@ class ActionTestRelevance(TensorDictModuleBase):
         )
         with torch.autocast(probs.device.type, enabled=False):
             centred = (onehot - probs).float()
-            variance = centred.pow(2).sum(-1).flatten(0, -2).mean(0)
+            variance = self._mean(centred.pow(2).sum(-1).flatten(0, -2))
             active = variance >= self.min_action_variance
             if not self.continuous_actions:  # Σ_a c_a = 0: the last choice adds nothing
                 centred = centred[..., :-1]
@@ -298,20 +304,41 @@ class ActionTestRelevance(TensorDictModuleBase):
                 )
             self.sum = u.new_zeros(u.shape[1:])
             self.sum_sq = u.new_zeros(u.shape[1:])
+        u_sum, u_sum_sq, samples = self._total(u.sum(0)), self._total(u.pow(2).sum(0)), u.shape[0]
+        if self.sum_over_ranks is not None:
+            samples = self._total(u.new_tensor(float(samples)))
         keep = (~active).view(-1, 1, 1)  # a frozen agent's rows keep their evidence
         beta = self.smoothing
-        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + u.sum(0)))
-        self.sum_sq.copy_(torch.where(keep, self.sum_sq, beta * self.sum_sq + u.pow(2).sum(0)))
-        self.count.copy_(torch.where(~active, self.count, beta * self.count + u.shape[0]))
+        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + u_sum))
+        self.sum_sq.copy_(torch.where(keep, self.sum_sq, beta * self.sum_sq + u_sum_sq))
+        self.count.copy_(torch.where(~active, self.count, beta * self.count + samples))
         self.count_sq.copy_(
-            torch.where(~active, self.count_sq, beta**2 * self.count_sq + u.shape[0])
+            torch.where(~active, self.count_sq, beta**2 * self.count_sq + samples)
         )
+
+    def _total(self, tensor: torch.Tensor) -> torch.Tensor:
+        """A sum over this batch's samples, summed over the ranks' batches."""
+        return tensor if self.sum_over_ranks is None else self.sum_over_ranks(tensor)
+
+    def _mean(self, values: torch.Tensor) -> torch.Tensor:
+        """The mean over the samples ``[N, ...]`` of every rank's batch."""
+        if self.sum_over_ranks is None:
+            return values.mean(0)
+        return self._total(values.sum(0)) / self._total(values.new_tensor(float(len(values))))
+
+    def _std(self, values: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """The unbiased std over the samples ``[N, ...]`` of every rank's batch."""
+        if self.sum_over_ranks is None:
+            return values.std(0)
+        n = self._total(values.new_tensor(float(len(values))))
+        return (self._total((values - mean).pow(2).sum(0)) / (n - 1).clamp_min(1)).sqrt()
 
     def _features(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
         if not self.state_conditioned:
             return centred
         frames = observation.flatten(0, -3)  # [N, M, obs]
-        mean, std = frames.mean(0), frames.std(0)
+        mean = self._mean(frames)
+        std = self._std(frames, mean)
         varies = std > 1e-6 * mean.abs().clamp_min(1.0)  # a constant dim is not a feature
         standardised = torch.where(varies, (observation - mean) / std.clamp_min(1e-12), 0.0)
         basis = torch.cat([torch.ones_like(standardised[..., :1]), standardised], -1)

@@ -16,6 +16,10 @@ So the update of a batch is
    fixed, so a credit-assignment loss runs it once for all of them;
 3. the followers: a target network after every critic step, and each schedule (ε) by the
    number of episodes that ended in the batch (the paper schedules ε over episodes).
+
+With ``data_parallel`` (:class:`~torchrl_prd.distributed.DataParallel`), ``data`` is this
+rank's share of the batch and every step is the step of the global batch: the minibatches are
+drawn over every rank's samples, the gradients summed over ranks, the episodes counted on all.
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 
+from torchrl_prd.distributed import DataParallel, SingleProcess
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.prd import PRDLoss
 from torchrl_prd.objectives.schedules import LinearSchedule
@@ -59,10 +64,12 @@ def clipped_step(optim: torch.optim.Optimizer, max_grad_norm: float) -> None:
     optim.step()
 
 
-def _check_finite(terms: TensorDictBase) -> None:
+def _non_finite_term(terms: TensorDictBase) -> str | None:
+    """The name of the first loss term of ``terms`` that is NaN or infinite."""
     for name, value in terms.items():
         if name.startswith("loss_") and not torch.isfinite(value).all():
-            raise NonFiniteLossError(name, f"{name} is {value.item()}")
+            return name
+    return None
 
 
 class ActorCriticUpdater:
@@ -93,6 +100,8 @@ class ActorCriticUpdater:
         actor_optim, critic_optim (torch.optim.Optimizer, optional): optimisers of the
             actor's and the critic's parameters; Adam at ``actor_lr`` / ``critic_lr`` if not
             given.
+        data_parallel (DataParallel, optional): the ranks that share each batch (module
+            docstring); it also starts them from rank 0's parameters. Defaults to one process.
 
     Examples:
         >>> updater = ActorCriticUpdater(loss, schedules=[LinearSchedule(loss, num_steps=15_000)])
@@ -115,6 +124,7 @@ class ActorCriticUpdater:
         precision: str = "fp32",
         actor_optim: torch.optim.Optimizer | None = None,
         critic_optim: torch.optim.Optimizer | None = None,
+        data_parallel: DataParallel | None = None,
     ):
         for name, value, minimum in (
             ("critic_minibatch_episodes", critic_minibatch_episodes, 0),
@@ -147,11 +157,14 @@ class ActorCriticUpdater:
         self.schedules = list(schedules)
         self.target_updater = target_updater
         self.precision = precision
+        self.ranks = SingleProcess() if data_parallel is None else data_parallel
+        self.ranks.attach(loss)
 
     def __call__(self, data: TensorDictBase) -> TensorDictBase:
         """Update on ``data`` (one collected batch); returns the joint step's loss terms,
         plus ``critic_loss_last`` and ``critic_explained_variance_last`` (the last
         critic-only step's fit) when there are critic-only steps."""
+        self.ranks.check_same_batch(data)
         terms = self.joint_step(data)
         if self.target_updater is not None:
             self.target_updater.step()
@@ -160,13 +173,13 @@ class ActorCriticUpdater:
             terms.set("critic_loss_last", critic_terms["loss_critic"])
             if "explained_variance" in critic_terms.keys():
                 terms.set("critic_explained_variance_last", critic_terms["explained_variance"])
-        episodes = int(data["next", "done"].sum())
+        episodes = int(self.ranks.sum(data["next", "done"].sum()))
         for schedule in self.schedules:
             schedule.step(episodes)
         return terms
 
     def critic_steps(self, n_trajectories: int) -> int:
-        """Critic-only steps on a batch of ``n_trajectories``: minibatches of
+        """Critic-only steps on a (global) batch of ``n_trajectories``: minibatches of
         ``critic_minibatch_episodes`` (the last one may be smaller)."""
         size = self.critic_minibatch_episodes
         return 0 if size == 0 else math.ceil(n_trajectories / size)
@@ -200,23 +213,27 @@ class ActorCriticUpdater:
         if self.epochs > 1 or self.minibatches > 1:
             data = self.fixed_advantage(data)  # a frame carries its advantage from here on
         first = None
+        actor_and_critic = (self.actor_optim, self.critic_optim)
+        joint = ("loss_objective", "loss_entropy", "loss_critic")
         for _ in range(self.epochs):
-            if self.minibatches == 1:
-                batches = (data,)
+            if self.minibatches == 1:  # the whole batch, an equal share on each rank
+                batches = ((data, 1 / self.ranks.world_size),)
             else:
                 frames = data.reshape(-1)
-                order = torch.randperm(frames.shape[0], device=frames.device)
-                batches = tuple(frames[index] for index in order.tensor_split(self.minibatches))
-            for batch in batches:
-                with autocast(self.precision, data_device(batch)):
-                    terms = self.loss(batch)
-                _check_finite(terms)
-                self.actor_optim.zero_grad(set_to_none=True)
-                self.critic_optim.zero_grad(set_to_none=True)
-                (terms["loss_objective"] + terms["loss_entropy"] + terms["loss_critic"]).backward()
-                for optim in (self.actor_optim, self.critic_optim):
-                    clipped_step(optim, self.max_grad_norm)
-                first = terms.detach() if first is None else first
+                n_frames = frames.shape[0]
+                order = self.ranks.permutation(n_frames, frames.device)
+                batches = tuple(
+                    (frames[mine], share)
+                    for mine, share in (
+                        self.ranks.local_share(index, n_frames)
+                        for index in order.tensor_split(self.minibatches)
+                    )
+                )
+            for batch, share in batches:
+                terms = self._step(
+                    lambda: self.loss(batch), joint, actor_and_critic, share, data_device(data)
+                )
+                first = terms if first is None else first
         return first
 
     def fit_critic(self, data: TensorDictBase) -> TensorDictBase | None:
@@ -224,7 +241,8 @@ class ActorCriticUpdater:
         minibatches of whole trajectories (the time axis and its returns stay intact), each
         with targets recomputed by the current critic; only the critic's optimiser steps.
         Returns the last step's terms (``None`` without critic-only steps)."""
-        steps = self.critic_steps(data.shape[0])
+        n_trajectories = data.shape[0]
+        steps = self.critic_steps(n_trajectories * self.ranks.world_size)
         if steps == 0:
             return None
         if data.batch_dims < 2:
@@ -237,17 +255,46 @@ class ActorCriticUpdater:
             critic_loss = self.loss.critic_loss
             with autocast(self.precision, data_device(data)):
                 data = self.loss.with_policy_inputs(data)
-        n_trajectories = data.shape[0]
-        for index in torch.randperm(n_trajectories, device=data.device).tensor_split(steps):
-            with autocast(self.precision, data_device(data)):
-                terms = critic_loss(data[index])
-            _check_finite(terms)
-            self.critic_optim.zero_grad(set_to_none=True)
-            terms["loss_critic"].backward()
-            clipped_step(self.critic_optim, self.max_grad_norm)
+        order = self.ranks.permutation(n_trajectories, data.device)
+        last = None
+        for index in order.tensor_split(steps):
+            mine, share = self.ranks.local_share(index, n_trajectories)
+            terms = self._step(
+                lambda: critic_loss(data[mine]),
+                ("loss_critic",),
+                (self.critic_optim,),
+                share,
+                data_device(data),
+            )
+            last = terms if terms is not None else last
             if self.target_updater is not None:
                 self.target_updater.step()
-        return terms.detach()
+        return last
+
+    def _step(self, loss_terms, objective, optimizers, share, device) -> TensorDictBase | None:
+        """One clipped step of ``optimizers`` on the sum of the ``objective`` terms of
+        ``loss_terms()``, this rank's ``share`` of the minibatch (``0``: it holds none of it,
+        and only adds to the sum of gradients). Returns the detached terms (``None`` for a
+        share of 0). Raises :class:`NonFiniteLossError` before stepping, on every rank, if a
+        term is not finite on any."""
+        terms = None
+        if share > 0:
+            with autocast(self.precision, device):
+                terms = loss_terms()
+        problem = None if terms is None else _non_finite_term(terms)
+        for optim in optimizers:
+            optim.zero_grad(set_to_none=True)
+        if terms is not None and problem is None:
+            total = sum(terms[name] for name in objective)
+            (total if share == 1 else total * share).backward()
+        parameters = [p for optim in optimizers for group in optim.param_groups for p in group["params"]]
+        if not self.ranks.sum_gradients(parameters, finite=problem is None):
+            if problem is None:
+                raise NonFiniteLossError("loss", "a loss term is not finite on another rank")
+            raise NonFiniteLossError(problem, f"{problem} is {terms[problem].item()}")
+        for optim in optimizers:
+            clipped_step(optim, self.max_grad_norm)
+        return None if terms is None else terms.detach()
 
     def state_dict(self) -> dict[str, Any]:
         """The optimisers' and schedules' states (the loss keeps its own)."""

@@ -11,6 +11,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import ClipPPOLoss, LossModule, SoftUpdate, ValueEstimators
 
+from torchrl_prd.distributed import DataParallel
 from torchrl_prd.envs import make_env
 from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
 from torchrl_prd.modules.relevance import ActionTestRelevance
@@ -206,9 +207,12 @@ def make_target_updater(cfg: DictConfig, loss: LossModule) -> SoftUpdate | None:
     return None if tau is None else SoftUpdate(loss, tau=tau)
 
 
-def make_updater(cfg: DictConfig, loss: LossModule) -> ActorCriticUpdater:
+def make_updater(
+    cfg: DictConfig, loss: LossModule, ranks: DataParallel | None = None
+) -> ActorCriticUpdater:
     """The update of one batch: Adam at ``optim``'s rates, the critic's own minibatch steps,
-    ``algorithm.epochs`` and ``minibatches``, the ε schedule and COMA's target critic."""
+    ``algorithm.epochs`` and ``minibatches``, the ε schedule and COMA's target critic, on
+    one process or shared by data-parallel ``ranks``."""
     threshold = make_threshold_schedule(cfg, loss)
     return ActorCriticUpdater(
         loss,
@@ -221,4 +225,5 @@ def make_updater(cfg: DictConfig, loss: LossModule) -> ActorCriticUpdater:
         schedules=[] if threshold is None else [threshold],
         target_updater=make_target_updater(cfg, loss),
         precision=cfg.optim.precision,
+        data_parallel=ranks if isinstance(ranks, DataParallel) else None,
     )

@@ -34,6 +34,7 @@ from torchrl_prd.envs.base import TaskArgumentError
 from torchrl_prd.envs.external import EXTERNAL_TASK_DEFAULTS
 from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
 from torchrl_prd.training.config import ConfigError, unknown_option
+from torchrl_prd.training.distributed import rank_overrides
 
 __all__ = [
     "config_error_line",
@@ -115,8 +116,10 @@ def _exit(err: BaseException) -> None:
 
 
 def run_cli(main: Callable[[], Any]) -> None:
-    """Run ``main`` (a ``@hydra.main`` function); exit with one line on a config error."""
+    """Run ``main`` (a ``@hydra.main`` function); exit with one line on a config error. The
+    ranks after the first of a torchrun job write no run directory (:func:`rank_overrides`)."""
     global _one_line_reports
+    sys.argv += rank_overrides()
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
         main()
         return

@@ -69,6 +69,7 @@ RANGES = {
     "optim.actor_lr": _POSITIVE,
     "optim.critic_lr": _POSITIVE,
     "optim.max_grad_norm": _POSITIVE,
+    "distributed.timeout_s": _POSITIVE,
 }
 
 

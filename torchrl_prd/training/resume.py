@@ -10,7 +10,7 @@ __all__ = ["RESUME_MAY_CHANGE", "check_resume"]
 # what a resumed run may change: how long it runs and how it evaluates, logs and checkpoints
 RESUME_MAY_CHANGE = (
     "collector.iterations", "eval.*", "logger.*", "checkpoint.interval", "progress_bar",
-    "device", "resume",
+    "device", "distributed.*", "resume",
 )
 
 

@@ -30,7 +30,9 @@ from torchrl_prd.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from torchrl_prd.distributed import SingleProcess
 from torchrl_prd.training.config import validate_config
+from torchrl_prd.training.distributed import join_ranks
 from torchrl_prd.training.resume import check_resume
 
 __all__ = ["TrainingRun", "build", "restore", "stored_config"]
@@ -69,12 +71,18 @@ class TrainingRun:
     episodes: int = 0
     logger_state: dict | None = field(default=None, repr=False)
 
+    @property
+    def ranks(self) -> SingleProcess:
+        """The data-parallel ranks sharing each batch (one process outside torchrun)."""
+        return self.updater.ranks
+
     def update(self, data: TensorDictBase) -> TensorDictBase:
-        """Count ``data`` (one collected batch) and run the :attr:`updater` on it; returns the
-        joint step's loss terms."""
+        """Count ``data`` (this rank's share of one collected batch) and run the
+        :attr:`updater` on it; returns the joint step's loss terms. The counters are the
+        whole batch's, every rank's."""
         self.iteration += 1
-        self.frames += data.numel()
-        self.episodes += int(data["next", "done"].sum())
+        self.frames += int(self.ranks.sum(torch.tensor(data.numel())))
+        self.episodes += int(self.ranks.sum(data["next", "done"].sum()))
         return self.updater(data)
 
     def state_dict(self) -> dict[str, Any]:
@@ -114,11 +122,14 @@ def build(cfg: DictConfig, *, collector: bool = True) -> TrainingRun:
     """A new run of ``cfg``: checks the config, seeds torch with ``cfg.seed`` (the same config
     builds the same networks), then makes the evaluation env, actor, loss and value
     estimator, the updater (optimisers, critic steps, ε schedule, target critic) and, unless
-    ``collector=False``, the collector of ``collector.iterations`` batches.
+    ``collector=False``, the collector of ``collector.iterations`` batches. Under torchrun it
+    joins the job's ranks first (:func:`~torchrl_prd.training.distributed.join_ranks`): each
+    collects its share of every batch.
 
     Raises :class:`~torchrl_prd.training.ConfigError` naming the option at fault.
     """
     cfg = validate_config(cfg)
+    ranks = join_ranks(cfg)
     torch.manual_seed(cfg.seed)
     env = make_task_env(cfg, num_envs=max(cfg.eval.episodes, 1), seed=cfg.seed + 10_000)
     actor = make_actor(cfg, env)
@@ -128,9 +139,9 @@ def build(cfg: DictConfig, *, collector: bool = True) -> TrainingRun:
         env=env,
         actor=actor,
         loss=loss,
-        updater=make_updater(cfg, loss),
+        updater=make_updater(cfg, loss, ranks),
         collector=make_collector(
-            cfg, actor, iterations=cfg.collector.iterations, seed=cfg.seed
+            cfg, actor, iterations=cfg.collector.iterations, seed=cfg.seed, ranks=ranks
         ) if collector else None,
     )
 

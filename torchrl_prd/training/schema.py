@@ -170,6 +170,11 @@ class LoggerConfig:
 
 
 @dataclass
+class DistributedConfig:
+    timeout_s: float = MISSING  # a collective waiting longer (a rank died or hangs) fails
+
+
+@dataclass
 class TrainingConfig:
     """The whole config of ``examples/prd_ac.py``."""
 
@@ -183,6 +188,7 @@ class TrainingConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)  # the evaluations
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)  # the checkpoints
     logger: LoggerConfig = field(default_factory=LoggerConfig)  # the logs
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)  # torchrun ranks
     resume: Optional[str] = MISSING  # a checkpoint or run directory to continue; null: none
     progress_bar: bool = MISSING  # a tqdm bar over the iterations
 
