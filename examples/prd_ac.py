@@ -88,8 +88,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
         # Update: one gradient step for the actor, the critic's own steps, ε per episode
         try:
             terms = run.update(data)
-        except NonFiniteLossError as err:
+        except NonFiniteLossError as err:  # raised on every rank at once
             path = checkpoint(f"nan_iteration{run.iteration}.pt")
+            run.ranks.barrier()  # nobody exits (and has torchrun stop rank 0) before it is saved
             raise NonFiniteLossError(
                 err.term, f"{err.term} is not finite at iteration {run.iteration}; saved {path}"
             ) from err

@@ -16,9 +16,15 @@ from conftest import ROOT, TINY, tiny_config
 from omegaconf import OmegaConf
 
 from torchrl_prd.distributed import DataParallel, SingleProcess
+from torchrl_prd.objectives import NonFiniteLossError
 from torchrl_prd.training import build, start_batch
 from torchrl_prd.training.collect import make_collector
-from torchrl_prd.training.distributed import local_num_envs, mean_over_ranks, rank_seed
+from torchrl_prd.training.distributed import (
+    join_ranks,
+    local_num_envs,
+    mean_over_ranks,
+    rank_seed,
+)
 
 WORLD = 2
 UPDATES = 2  # the second also reads the first's Adam moments and relevance evidence
@@ -28,7 +34,8 @@ UPDATES = 2  # the second also reads the first's Adam moments and relevance evid
 # target critic
 EPSILON = "algorithm.relevance_threshold.start=0.01"  # relevant sets from the first batch
 CASES = {
-    "prd_ac": ["algorithm=prd_ac", EPSILON],
+    "prd_ac": ["algorithm=prd_ac", EPSILON, "algorithm.relevance_threshold.end=0.05",
+               "algorithm.relevance_threshold.episodes=16"],  # ε moves with all episodes
     "prd_ac_minibatches": ["algorithm=prd_ac", EPSILON, "algorithm.minibatches=4",
                            "algorithm.clip_epsilon=0.2"],
     "prd_ac_action": ["algorithm=prd_ac_action"],
@@ -44,8 +51,13 @@ def _flat(state: dict) -> torch.Tensor:
     return torch.cat([t.detach().flatten().double() for t in state.values()])
 
 
+def _schedule_steps(run) -> list[int]:
+    return [schedule.step_count for schedule in run.updater.schedules]
+
+
 def _update_on_ranks(rank, init_file, cases, out):
-    """A rank of the spawned group: updates on its half of each case's batch, then collects."""
+    """A rank of the spawned group: updates on its half of each case's batch, then collects
+    with the collector it collected with before the update."""
     os.environ.update(WORLD_SIZE=str(WORLD), RANK=str(rank))
     torch.set_num_threads(1)
     dist.init_process_group(
@@ -54,7 +66,10 @@ def _update_on_ranks(rank, init_file, cases, out):
     )
     results = {}
     for name, (cfg, data, seed) in cases.items():
-        run = build(cfg, collector=False)  # joins the initialised group
+        run = build(cfg)  # joins the initialised group
+        start_batch(run.collector, cfg.seed, 0, rank)
+        batches = iter(run.collector)
+        before = next(batches)
         n = data.shape[0] // WORLD
         torch.manual_seed(seed)  # rank 0 draws the minibatches, as the one process did
         for _ in range(UPDATES):
@@ -63,25 +78,46 @@ def _update_on_ranks(rank, init_file, cases, out):
         gathered = [torch.empty_like(flat) for _ in range(WORLD)]
         dist.all_gather(gathered, flat)
 
-        # on-policy: each rank's own batch, sampled by the actor it just updated
-        collector = make_collector(cfg, run.actor, iterations=1, seed=cfg.seed, ranks=run.ranks)
-        start_batch(collector, cfg.seed, 0, rank)
-        batch = next(iter(collector))
-        collector.shutdown()
+        # on-policy: the long-lived collector, synced, samples from the updated actor
+        run.collector.update_policy_weights_()
+        start_batch(run.collector, cfg.seed, 1, rank)
+        after = next(batches)
+        run.collector.shutdown()
         with torch.no_grad():
-            log_prob = run.actor.get_dist(batch).log_prob(batch["agents", "action"])
-        observed = batch["agents", "observation"].sum().reshape(1).double()
+            log_prob = run.actor.get_dist(after).log_prob(after["agents", "action"])
+            stale = run.actor.get_dist(before).log_prob(before["agents", "action"])
+        observed = before["agents", "observation"].sum().reshape(1).double()
         seen = [torch.empty_like(observed) for _ in range(WORLD)]
         dist.all_gather(seen, observed)
         results[name] = {
             "state": run.loss.state_dict(),
+            "schedule_steps": _schedule_steps(run),
             "same_on_every_rank": all(torch.equal(g, gathered[0]) for g in gathered),
             "episodes": run.episodes,
             "frames": run.frames,
-            "on_policy": torch.allclose(log_prob, batch["agents", "action_log_prob"], atol=1e-6),
-            "batch_shape": tuple(batch.batch_size),
+            "on_policy": torch.allclose(log_prob, after["agents", "action_log_prob"], atol=1e-6),
+            "stale_policy_differs": not torch.allclose(
+                stale, before["agents", "action_log_prob"], atol=1e-6),
+            "batch_shape": tuple(after.batch_size),
             "ranks_collect_apart": seen[0].item() != seen[1].item(),
         }
+
+    # a loss that overflows on one rank's data, a batch of another size: every rank raises
+    cfg, data, _ = cases["prd_ac"]
+    run = build(cfg, collector=False)
+    shard = data[rank * 4:(rank + 1) * 4].clone()
+    if rank == 1:
+        shard["next", "agents", "reward"] = torch.full_like(shard["next", "agents", "reward"],
+                                                            3e38)
+    errors = []
+    for batch in (shard, data[: 4 + 2 * rank]):
+        try:
+            run.update(batch)
+            errors.append(None)
+        except (NonFiniteLossError, ValueError) as err:
+            errors.append(f"{type(err).__name__}: {err}")
+    results["errors"] = errors
+    results["means"] = mean_over_ranks(run.ranks, {"a": float(rank), **({"b": 5.0} if rank else {})})
     torch.save(results, f"{out}.rank{rank}")
     dist.destroy_process_group()
 
@@ -102,7 +138,8 @@ def two_rank_results(tmp_path_factory):
         torch.manual_seed(1234)
         for _ in range(UPDATES):
             run.update(data)
-        references[name] = (run.loss.state_dict(), run.episodes, run.frames)
+        references[name] = (run.loss.state_dict(), run.episodes, run.frames,
+                            _schedule_steps(run))
     mp.spawn(_update_on_ranks, args=(str(tmp / "init"), cases, str(tmp / "out")), nprocs=WORLD)
     ranks = [torch.load(f"{tmp / 'out'}.rank{r}", weights_only=False) for r in range(WORLD)]
     return references, ranks
@@ -113,10 +150,11 @@ def test_an_update_on_two_ranks_is_the_update_of_one_process_on_their_batches(
     name, two_rank_results
 ):
     references, ranks = two_rank_results
-    state, episodes, frames = references[name]
+    state, episodes, frames, schedule_steps = references[name]
     result = ranks[0][name]
     assert result["same_on_every_rank"]
     assert (result["episodes"], result["frames"]) == (episodes, frames)  # counted globally
+    assert result["schedule_steps"] == schedule_steps  # ε by every rank's episodes
     assert state.keys() == result["state"].keys()
     for key, expected in state.items():
         torch.testing.assert_close(result["state"][key], expected, atol=2e-5, rtol=1e-4,
@@ -129,9 +167,30 @@ def test_an_update_on_two_ranks_is_the_update_of_one_process_on_their_batches(
 def test_every_rank_collects_its_own_share_on_policy(name, two_rank_results):
     _, ranks = two_rank_results
     for result in (ranks[0][name], ranks[1][name]):
-        assert result["on_policy"]
+        assert result["on_policy"] and result["stale_policy_differs"]
         assert result["batch_shape"] == (4, 6)  # num_envs=8 over 2 ranks
         assert result["ranks_collect_apart"]  # seed streams of their own
+
+
+def test_a_failure_on_one_rank_raises_on_every_rank(two_rank_results):
+    _, ranks = two_rank_results
+    for rank, result in enumerate(ranks):
+        non_finite, other_size = result["errors"]
+        assert non_finite.startswith("NonFiniteLossError")
+        expected = "loss_objective is " if rank == 1 else "not finite on another rank"
+        assert expected in non_finite
+        assert other_size.startswith("ValueError") and "the same size" in other_size
+
+
+def test_a_metric_is_averaged_over_the_ranks_that_report_it(two_rank_results):
+    _, ranks = two_rank_results
+    assert ranks[0]["means"] == ranks[1]["means"] == {"a": 0.5, "b": 5.0}
+
+
+def test_under_torchrun_each_rank_takes_its_own_gpu(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ValueError, match=r"device=cuda:0: under torchrun each rank"):
+        join_ranks(OmegaConf.merge(tiny_config("collector.num_envs=4"), {"device": "cuda:0"}))
 
 
 def test_one_process_is_a_group_of_one():

@@ -15,11 +15,18 @@ optimiser step sees the gradient of the *global* minibatch, whatever the number 
 - statistics that a module folds in per batch (e.g. :class:`~torchrl_prd.ActionTestRelevance`'s
   running sums) are summed over ranks through its ``sum_over_ranks`` hook.
 
-So one update on N ranks equals the update of one process on the ranks' batches concatenated
-(to float tolerance). :class:`SingleProcess` is the same interface for one process, and does
+So one update on N ranks equals the update of one process on the ranks' batches concatenated,
+up to the order of float sums, for losses that are plain means over their samples (TorchRL's
+default ``reduction="mean"``, no mask keys, no advantage normalised over the batch) and draw no
+random numbers of their own (a continuous policy's sampled entropy draws from each rank's
+stream). Adam turns a gradient that is pure float noise (one the maths makes zero, e.g. the
+query LayerNorm's bias under centred queries) into full steps whose sign follows that noise,
+so such parameters agree only to a learning rate. :class:`SingleProcess` is the same interface for one process, and does
 exactly what the updater did before data parallelism: no communication, no weights.
 """
 from __future__ import annotations
+
+import functools
 
 import torch
 import torch.distributed as dist
@@ -50,6 +57,9 @@ class SingleProcess:
 
     def check_same_batch(self, data) -> None:
         """Nothing to compare."""
+
+    def barrier(self) -> None:
+        """Nobody to wait for."""
 
     def sum_gradients(self, parameters: list[torch.Tensor], finite: bool = True) -> bool:
         """Whether every process's loss was finite: here, ``finite``."""
@@ -87,7 +97,9 @@ class DataParallel(SingleProcess):
         group's :meth:`sum` to every submodule with a ``sum_over_ranks`` hook."""
         for tensor in module.state_dict().values():
             if isinstance(tensor, torch.Tensor) and tensor.numel():
-                dist.broadcast(tensor, self._source, group=self.group)
+                shared = self._here(tensor)
+                dist.broadcast(shared, self._source, group=self.group)
+                tensor.copy_(shared)
         for submodule in module.modules():
             if hasattr(submodule, "sum_over_ranks"):
                 submodule.sum_over_ranks = self.sum
@@ -132,6 +144,10 @@ class DataParallel(SingleProcess):
                 f"{tuple(data.batch_size)}"
             )
 
+    def barrier(self) -> None:
+        """Wait until every rank is here."""
+        dist.barrier(group=self.group)
+
     def sum_gradients(self, parameters: list[torch.Tensor], finite: bool = True) -> bool:
         """Sum ``parameters``' gradients over the ranks, in one all-reduce.
 
@@ -140,18 +156,20 @@ class DataParallel(SingleProcess):
         loss was ``finite``, so that all raise together instead of leaving the others waiting.
         """
         if not parameters:
-            return bool(self.sum(torch.tensor(float(not finite))).item() == 0)
-        reference = parameters[0]
+            return self.sum(torch.tensor(float(not finite))).item() == 0
+        dtype = functools.reduce(torch.promote_types, (p.dtype for p in parameters))
         pieces = [
-            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).float()
+            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).to(dtype)
             for p in parameters
         ]
         flags = torch.tensor(
             [float(p.grad is not None) for p in parameters] + [float(not finite)],
-            device=reference.device,
+            dtype=dtype,
+            device=parameters[0].device,
         )
-        buffer = torch.cat(pieces + [flags])
+        buffer = self._here(torch.cat(pieces + [flags]))
         dist.all_reduce(buffer, group=self.group)
+        buffer = buffer.to(parameters[0].device)
         if buffer[-1].item() > 0:
             return False
         sizes = [p.numel() for p in parameters]

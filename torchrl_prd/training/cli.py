@@ -34,7 +34,7 @@ from torchrl_prd.envs.base import TaskArgumentError
 from torchrl_prd.envs.external import EXTERNAL_TASK_DEFAULTS
 from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
 from torchrl_prd.training.config import ConfigError, unknown_option
-from torchrl_prd.training.distributed import rank_overrides
+from torchrl_prd.training.distributed import rank_overrides, world_size
 
 __all__ = [
     "config_error_line",
@@ -119,6 +119,8 @@ def run_cli(main: Callable[[], Any]) -> None:
     """Run ``main`` (a ``@hydra.main`` function); exit with one line on a config error. The
     ranks after the first of a torchrun job write no run directory (:func:`rank_overrides`)."""
     global _one_line_reports
+    if world_size() > 1 and {"-m", "--multirun"} & set(sys.argv):
+        sys.exit("error: a torchrun job is one run: drop -m / --multirun (or sweep without torchrun)")
     sys.argv += rank_overrides()
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
         main()

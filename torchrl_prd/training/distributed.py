@@ -62,7 +62,13 @@ def join_ranks(cfg: DictConfig) -> SingleProcess:
         return SingleProcess()
     local_num_envs(cfg, ranks)  # fail before the rendezvous
     if not dist.is_initialized():
-        cuda = torch.device(cfg.device).type == "cuda"
+        device = torch.device(cfg.device)
+        cuda = device.type == "cuda"
+        if cuda and device.index is not None:
+            raise ConfigError(
+                f"device={cfg.device}: under torchrun each rank takes the GPU of its "
+                "LOCAL_RANK; set device=cuda"
+            )
         if cuda:
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         dist.init_process_group(
@@ -87,12 +93,20 @@ def rank_seed(seed: int, rank: int, iteration: int = 0) -> int:
 
 
 def mean_over_ranks(ranks: SingleProcess, metrics: dict[str, float]) -> dict[str, float]:
-    """``metrics`` (the same names on every rank) averaged over the ranks."""
-    if ranks.world_size == 1 or not metrics:
+    """Each metric averaged over the ranks that report it (a rank's batch may lack one, e.g.
+    a reward when no episode ended): the mean of every rank's mean, std or precision."""
+    if ranks.world_size == 1:
         return metrics
-    names = sorted(metrics)
-    values = ranks.sum(torch.tensor([metrics[name] for name in names], dtype=torch.float64))
-    return {name: value / ranks.world_size for name, value in zip(names, values.tolist())}
+    reported: list[list[str]] = [[] for _ in range(ranks.world_size)]
+    dist.all_gather_object(reported, sorted(metrics), group=ranks.group)
+    names = sorted(set().union(*reported))
+    values = [metrics.get(name, 0.0) for name in names]
+    counts = [float(name in metrics) for name in names]
+    totals = ranks.sum(torch.tensor(values + counts, dtype=torch.float64)).tolist()
+    return {
+        name: total / count
+        for name, total, count in zip(names, totals[: len(names)], totals[len(names):])
+    }
 
 
 def rank_overrides() -> list[str]:

@@ -133,7 +133,7 @@ def build(cfg: DictConfig, *, collector: bool = True) -> TrainingRun:
     torch.manual_seed(cfg.seed)
     env = make_task_env(cfg, num_envs=max(cfg.eval.episodes, 1), seed=cfg.seed + 10_000)
     actor = make_actor(cfg, env)
-    loss = make_loss(cfg, env, actor)
+    loss = make_loss(cfg, env, actor).to(cfg.device)  # its buffers too: ε, the estimators' sums
     return TrainingRun(
         cfg=cfg,
         env=env,

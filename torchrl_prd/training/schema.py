@@ -171,7 +171,8 @@ class LoggerConfig:
 
 @dataclass
 class DistributedConfig:
-    timeout_s: float = MISSING  # a collective waiting longer (a rank died or hangs) fails
+    # a collective waiting longer (a rank died or hangs) fails; runs saved without it: 300
+    timeout_s: float = 300.0
 
 
 @dataclass
