@@ -7,7 +7,7 @@ from conftest import make_actor, make_batch, PerAgentLogits, stub_critic
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_prd import PRDCritic, PRDLoss
-from torchrl_prd.modules.relevance import AttentionRelevance
+from torchrl_prd.modules.relevance import AttentionRelevance, RunningRelevance
 
 M, OBS, A = 3, 4, 5
 UNIFORM = torch.full((M, M), 1.0 / M)
@@ -126,3 +126,39 @@ def test_the_default_estimator_follows_the_loss_keys():
     torch.testing.assert_close(out[group, "r"], weight.expand(2, 5, M, M))
     torch.testing.assert_close(loss.relevance(td), weight.expand(2, 5, M, M))
     assert torch.isfinite(loss(td)["loss_objective"])
+
+
+class BatchCounter(RunningRelevance):
+    """A new running estimator is two methods: agent i is relevant to stream (i + n) mod M
+    after n batches."""
+
+    def __init__(self, n_agents: int):
+        super().__init__(n_agents)
+        self.in_keys = [("agents", "observation")]
+        self.out_keys = [("agents", "relevance")]
+        self.register_buffer("batches", torch.zeros((), dtype=torch.long))
+
+    def relevance(self) -> torch.Tensor:
+        return torch.eye(self.n_agents).roll(int(self.batches), -1)
+
+    def update(self, observation: torch.Tensor) -> None:
+        self.batches += 1
+
+
+def test_a_running_estimator_gates_with_earlier_batches_and_is_read_without_updating():
+    torch.manual_seed(0)
+    M, OBS, A = 3, 4, 2
+    estimator = BatchCounter(M)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8),
+                   relevance_estimator=estimator)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
+    td = make_batch((2, 5), M, OBS, A)
+    loss(td)  # gated by the estimate before the batch (the identity), then folded in
+    assert int(estimator.batches) == 1
+    shifted = torch.eye(M).roll(1, -1).bool().expand(2, 5, M, M)
+    assert torch.equal(loss.relevant_set(td), shifted)  # read, not updated
+    assert torch.equal(loss.compute_advantage(td, update_relevance=False)["agents", "relevance"],
+                       shifted.float())
+    assert int(estimator.batches) == 1
+    loss.compute_advantage(td)
+    assert int(estimator.batches) == 2

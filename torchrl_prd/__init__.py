@@ -13,6 +13,7 @@ from torchrl_prd.modules import (
     COMAIndivCritic,
     make_prd_actor,
     PRDCritic,
+    RunningRelevance,
 )
 from torchrl_prd.objectives import (
     ActorCriticUpdater,
@@ -49,6 +50,7 @@ __all__ = [
     "PRDCritic",
     "PRDLoss",
     "PairwiseGAE",
+    "RunningRelevance",
     "load_policy",
     "make_prd_actor",
 ]

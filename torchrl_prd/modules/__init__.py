@@ -2,7 +2,7 @@
 from torchrl_prd.modules.actor import make_prd_actor, OwnFirstObservations
 from torchrl_prd.modules.coma_critic import COMACritic, COMAIndivCritic
 from torchrl_prd.modules.prd_critic import PRDCritic, PRDCriticNet
-from torchrl_prd.modules.relevance import ActionTestRelevance, AttentionRelevance
+from torchrl_prd.modules.relevance import ActionTestRelevance, AttentionRelevance, RunningRelevance
 
 __all__ = [
     "ActionTestRelevance",
@@ -12,5 +12,6 @@ __all__ = [
     "OwnFirstObservations",
     "PRDCritic",
     "PRDCriticNet",
+    "RunningRelevance",
     "make_prd_actor",
 ]

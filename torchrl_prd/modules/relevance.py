@@ -15,9 +15,11 @@ here.
   ``Â_ij`` against agent i's centred action, a randomised experiment because decentralised
   actions are drawn independently given the state.
 
-An estimator that learns across batches keeps a running estimate (like TorchRL's ``VecNorm``):
-its forward updates it, and inside :meth:`ActionTestRelevance.frozen` it only reads it, which
-is how :meth:`PRDLoss.relevance <torchrl_prd.PRDLoss.relevance>` reports it without updating.
+An estimator that learns across batches subclasses :class:`RunningRelevance` (like TorchRL's
+``VecNorm``, a running estimate in buffers): its forward gates a batch with the estimate of the
+batches before it and folds the batch in, and inside :meth:`RunningRelevance.frozen` it only
+reads it, which is how :meth:`PRDLoss.relevance <torchrl_prd.PRDLoss.relevance>` reports it
+without updating.
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ from tensordict.utils import NestedKey
 
 from torchrl_prd.modules.action_spaces import onehot_actions
 
-__all__ = ["ActionTestRelevance", "AttentionRelevance", "RELEVANCE_ESTIMATORS"]
+__all__ = ["ActionTestRelevance", "AttentionRelevance", "RELEVANCE_ESTIMATORS", "RunningRelevance"]
 
 #: the estimators by name (the training config's ``algorithm.relevance.estimator``)
 RELEVANCE_ESTIMATORS = ("attention", "action_test")
@@ -64,7 +66,83 @@ class AttentionRelevance(TensorDictModuleBase):
         return tensordict
 
 
-class ActionTestRelevance(TensorDictModuleBase):
+class RunningRelevance(TensorDictModuleBase):
+    """A relevance estimator with a running estimate across batches.
+
+    Its forward writes the estimate of the batches before this one, ``[*B, M, M]`` (a gate
+    chosen on a batch's own data would select the very gradient terms it multiplies), then,
+    unless inside :meth:`frozen`, folds the batch in. A subclass writes what is new: its
+    ``in_keys`` (the first ``[*B, M, ...]``, for the batch's shape), :meth:`relevance` (the
+    estimate ``[M, M]``) and :meth:`update` (one batch's ``in_keys`` tensors folded in), and
+    keeps its estimate in buffers, so that checkpoints carry it. In data-parallel training
+    (:class:`~torchrl_prd.distributed.DataParallel`) the batch is every rank's: ``update`` sums
+    its batch statistics with :meth:`_total` (or :meth:`_mean`, :meth:`_std`), which sum over
+    the ranks through ``sum_over_ranks``, so every rank keeps the same estimate.
+
+    Args:
+        n_agents (int): M.
+    """
+
+    def __init__(self, n_agents: int):
+        super().__init__()
+        if int(n_agents) != n_agents or n_agents < 1:
+            raise ValueError(f"n_agents must be a positive integer, got {n_agents}")
+        self.n_agents = int(n_agents)
+        self._frozen = False
+        # set by DataParallel: a batch statistic's sum over the ranks; None: this batch alone
+        self.sum_over_ranks = None
+
+    @contextlib.contextmanager
+    def frozen(self):
+        """Read the running estimate without updating it (``forward`` then needs only the
+        first of its ``in_keys``, for the batch shape)."""
+        previous, self._frozen = self._frozen, True
+        try:
+            yield self
+        finally:
+            self._frozen = previous
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        first = tensordict.get(self.in_keys[0])
+        if first.shape[-2] != self.n_agents:
+            raise ValueError(
+                f"{self.in_keys[0]!r} has {first.shape[-2]} agents {tuple(first.shape)}, "
+                f"this estimator was built for {self.n_agents}"
+            )
+        relevance = self.relevance().to(first.device)
+        if not self._frozen:
+            self.update(*(tensordict.get(key) for key in self.in_keys))
+        shape = first.shape[:-2] + (self.n_agents, self.n_agents)
+        tensordict.set(self.out_keys[0], relevance.expand(shape))
+        return tensordict
+
+    def relevance(self) -> torch.Tensor:
+        """The estimate ``[M, M]`` (``[i, j]``: how much a_i matters to r_j)."""
+        raise NotImplementedError
+
+    def update(self, *batch: torch.Tensor) -> None:
+        """Fold one batch (its ``in_keys`` tensors, in order) into the running estimate."""
+        raise NotImplementedError
+
+    def _total(self, tensor: torch.Tensor) -> torch.Tensor:
+        """A sum over this batch's samples, summed over the ranks' batches."""
+        return tensor if self.sum_over_ranks is None else self.sum_over_ranks(tensor)
+
+    def _mean(self, values: torch.Tensor) -> torch.Tensor:
+        """The mean over the samples ``[N, ...]`` of every rank's batch."""
+        if self.sum_over_ranks is None:
+            return values.mean(0)
+        return self._total(values.sum(0)) / self._total(values.new_tensor(float(len(values))))
+
+    def _std(self, values: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """The unbiased std over the samples ``[N, ...]`` of every rank's batch."""
+        if self.sum_over_ranks is None:
+            return values.std(0)
+        n = self._total(values.new_tensor(float(len(values))))
+        return (self._total((values - mean).pow(2).sum(0)) / (n - 1).clamp_min(1)).sqrt()
+
+
+class ActionTestRelevance(RunningRelevance):
     r"""Relevance from a randomised experiment on each agent's action: a running z-test.
 
     Decentralised agents draw their actions independently given the state, so agent i's
@@ -152,16 +230,13 @@ class ActionTestRelevance(TensorDictModuleBase):
         advantage_key: NestedKey | None = None,
         relevance_key: NestedKey | None = None,
     ):
-        super().__init__()
-        if int(n_agents) != n_agents or n_agents < 1:
-            raise ValueError(f"n_agents must be a positive integer, got {n_agents}")
+        super().__init__(n_agents)
         if not 0 <= smoothing < 1:
             raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
         if not min_action_variance >= 0:
             raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
         if not 0 < alpha < 1:
             raise ValueError(f"alpha must be in (0, 1), got {alpha}")
-        self.n_agents = int(n_agents)
         self.state_conditioned = bool(state_conditioned)
         self.continuous_actions = bool(continuous_actions)
         self.smoothing = float(smoothing)
@@ -181,19 +256,6 @@ class ActionTestRelevance(TensorDictModuleBase):
         self.register_buffer("count_sq", torch.zeros(self.n_agents))
         self.register_buffer("sum", torch.zeros(0))
         self.register_buffer("sum_sq", torch.zeros(0))
-        self._frozen = False
-        # set by DataParallel: a batch statistic's sum over the ranks; None: this batch alone
-        self.sum_over_ranks = None
-
-    @contextlib.contextmanager
-    def frozen(self):
-        """Read the running estimate without updating it (``forward`` then needs only the
-        observations, for the batch shape)."""
-        previous, self._frozen = self._frozen, True
-        try:
-            yield self
-        finally:
-            self._frozen = previous
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in ("sum", "sum_sq"):  # sized by the first batch: take the saved size
@@ -201,28 +263,6 @@ class ActionTestRelevance(TensorDictModuleBase):
                 saved = state_dict[prefix + name]
                 setattr(self, name, saved.new_empty(saved.shape, device=self.count.device))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        observation_key, action_key, probs_key, advantage_key = self.in_keys
-        observation = tensordict.get(observation_key)
-        if observation.shape[-2] != self.n_agents:
-            raise ValueError(
-                f"{observation_key!r} has {observation.shape[-2]} agents "
-                f"{tuple(observation.shape)}, this estimator was built for {self.n_agents}"
-            )
-        # the batch is gated by the evidence of the batches before it: a gate chosen on this
-        # batch's own c_i Â_ij would select the very gradient terms it multiplies
-        relevance = self.relevance().to(observation.device)
-        if not self._frozen:
-            self.update(
-                observation,
-                tensordict.get(action_key),
-                tensordict.get(probs_key),
-                tensordict.get(advantage_key),
-            )
-        shape = observation.shape[:-2] + (self.n_agents, self.n_agents)
-        tensordict.set(self.out_keys[0], relevance.expand(shape))
-        return tensordict
 
     def statistic(self) -> torch.Tensor:
         """The standardised chi-square ``z_ij`` ``[M, M]`` of the evidence so far: ``nan``
@@ -315,23 +355,6 @@ class ActionTestRelevance(TensorDictModuleBase):
         self.count_sq.copy_(
             torch.where(~active, self.count_sq, beta**2 * self.count_sq + samples)
         )
-
-    def _total(self, tensor: torch.Tensor) -> torch.Tensor:
-        """A sum over this batch's samples, summed over the ranks' batches."""
-        return tensor if self.sum_over_ranks is None else self.sum_over_ranks(tensor)
-
-    def _mean(self, values: torch.Tensor) -> torch.Tensor:
-        """The mean over the samples ``[N, ...]`` of every rank's batch."""
-        if self.sum_over_ranks is None:
-            return values.mean(0)
-        return self._total(values.sum(0)) / self._total(values.new_tensor(float(len(values))))
-
-    def _std(self, values: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        """The unbiased std over the samples ``[N, ...]`` of every rank's batch."""
-        if self.sum_over_ranks is None:
-            return values.std(0)
-        n = self._total(values.new_tensor(float(len(values))))
-        return (self._total((values - mean).pow(2).sum(0)) / (n - 1).clamp_min(1)).sqrt()
 
     def _features(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
         if not self.state_conditioned:

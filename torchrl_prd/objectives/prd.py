@@ -24,7 +24,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.utils import _cache_values, distance_loss
 
 from torchrl_prd.modules.action_spaces import sum_action_dims
-from torchrl_prd.modules.relevance import AttentionRelevance
+from torchrl_prd.modules.relevance import AttentionRelevance, RunningRelevance
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.relevance import relevant_pairs
@@ -327,7 +327,8 @@ class PRDLoss(CreditAssignmentLoss):
         :meth:`forward` reuses an advantage it finds, and the relevance that came with it, so
         several epochs on one batch (PPO style) keep the credit of the critic that was current
         at collection. ``update_relevance=False`` reads a relevance estimator with a running
-        estimate (a ``frozen()`` method) without folding this batch in: for analysis.
+        estimate (:class:`~torchrl_prd.modules.relevance.RunningRelevance`) without folding
+        this batch in: for analysis.
         """
         tensordict = tensordict.clone(False)
         self._check_inputs(tensordict)
@@ -354,11 +355,11 @@ class PRDLoss(CreditAssignmentLoss):
     def relevance(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The relevance estimator's ``[*B, M, M]`` on ``tensordict``'s steps, with the current
         critic (detached). An estimator that reads only the attention skips the values; one
-        with a running estimate (a ``frozen()`` method, e.g.
-        :class:`~torchrl_prd.modules.relevance.ActionTestRelevance`) is read, not updated."""
+        with a running estimate (:class:`~torchrl_prd.modules.relevance.RunningRelevance`,
+        e.g. :class:`~torchrl_prd.ActionTestRelevance`) is read, not updated."""
         keys = self.tensor_keys
         tensordict = tensordict.clone(False)
-        if hasattr(self.relevance_estimator, "frozen"):
+        if isinstance(self.relevance_estimator, RunningRelevance):
             self._check_observation(tensordict)
             return self._estimate_relevance(tensordict, update=False)
         if list(map(unravel_key, self.relevance_estimator.in_keys)) == [
@@ -391,12 +392,13 @@ class PRDLoss(CreditAssignmentLoss):
 
     def _estimate_relevance(self, outputs: TensorDictBase, update: bool = True) -> torch.Tensor:
         """The estimator's relevance on a batch that holds the critic's outputs, detached and
-        checked against the ``[*B, M, M]`` layout; ``update=False`` reads an estimator with a
-        running estimate (``frozen()``) without folding the batch in."""
+        checked against the ``[*B, M, M]`` layout; ``update=False`` reads a
+        :class:`~torchrl_prd.modules.relevance.RunningRelevance` without folding the batch in."""
         keys = self.tensor_keys
-        frozen = getattr(self.relevance_estimator, "frozen", None)
-        with frozen() if frozen is not None and not update else contextlib.nullcontext():
-            relevance = self.relevance_estimator(outputs.copy()).get(keys.relevance, None)
+        estimator = self.relevance_estimator
+        read_only = isinstance(estimator, RunningRelevance) and not update
+        with estimator.frozen() if read_only else contextlib.nullcontext():
+            relevance = estimator(outputs.copy()).get(keys.relevance, None)
         observation = outputs.get(keys.observation)
         expected = observation.shape[:-1] + observation.shape[-2:-1]
         if relevance is None or relevance.shape != expected:
