@@ -247,6 +247,17 @@ def test_a_torchrun_job_logs_and_checkpoints_once_and_resumes(tmp_path):
     assert state["iteration"] == 3 and state["episodes"] == 12
     assert OmegaConf.create(state["config"]).collector.num_envs == 4
 
+    # at another number of ranks: one process collects the same global batch
+    alone = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "prd_ac.py"), *options,
+         "collector.iterations=4", f"resume={run_dir}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    assert state["iteration"] == 4 and state["episodes"] == 16
+
 
 @pytest.mark.slow
 def test_a_torchrun_job_resumed_at_the_same_ranks_ends_as_an_uninterrupted_one(tmp_path):
