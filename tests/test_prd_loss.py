@@ -16,7 +16,6 @@ from conftest import (
 from torchrl.objectives import LossModule
 
 from torchrl_prd import LinearSchedule, PRDCritic, PRDLoss
-from torchrl_prd.objectives.trajectory import continues
 
 M, OBS, A = 3, 4, 5
 GAMMA, LMBDA, CRITIC_LMBDA = 0.9, 0.7, 0.5
@@ -275,42 +274,6 @@ def test_shifted_bootstrap_equals_a_full_next_state_pass(batch, mlp_actor):
     shifted = estimator._next_value(td, value, done, time_dim, None)
     full = estimator._next_value_all(td, done, time_dim, None)
     torch.testing.assert_close(shifted, full)
-
-
-@pytest.mark.parametrize("batch", BATCHES)
-def test_one_critic_call_on_steps_and_bootstrap_states_gives_both_calls_targets(batch, mlp_actor):
-    """The values at the bootstrap states from the steps' critic call give the same values,
-    advantages and TD(λ) targets as the estimator's own call on them, and the same gradient;
-    the targets alone (critic-only steps) are the same targets."""
-    torch.manual_seed(0)
-    loss = PRDLoss(mlp_actor(OBS, A), PRDCritic(M, OBS, A, embed_dim=8, hidden_dim=8))
-    loss.make_value_estimator(gamma=0.9, lmbda=0.8)
-    td = _with_probs(loss, make_batch(batch, M, OBS, A, ends=ENDS))
-    two_calls, one_call = td.clone(False), td.clone(False)
-    value, outputs = loss._critic_values(two_calls)
-    loss._estimate(two_calls, value)
-    merged, merged_outputs, bootstrap = loss._critic_values_and_bootstrap(one_call)
-    loss._estimate(one_call, merged, bootstrap)
-    n_bootstrap = int((~continues(td["next", "done"], td.ndim - 1)).sum())
-    assert bootstrap.shape == (n_bootstrap, M, M, 1)
-    torch.testing.assert_close(merged, value)
-    torch.testing.assert_close(merged_outputs["agents", "attention_weight"],
-                               outputs["agents", "attention_weight"])
-    for key in (("agents", "pairwise_advantage"), ("agents", "pairwise_value_target")):
-        torch.testing.assert_close(one_call[key], two_calls[key])
-    targets_only = td.clone(False)  # a critic-only step's: the targets without Â_ij
-    loss._estimate(targets_only, merged.detach(), bootstrap, advantage=False)
-    assert ("agents", "pairwise_advantage") not in targets_only.keys(True)
-    torch.testing.assert_close(targets_only["agents", "pairwise_value_target"],
-                               two_calls["agents", "pairwise_value_target"])
-    grads = []
-    for v in (value, merged):
-        loss.zero_grad()
-        v.square().sum().backward()
-        grads.append([p.grad.clone() for p in loss.critic_network_params.values(True, True)
-                      if p.grad is not None])
-    for a, b in zip(*grads):
-        torch.testing.assert_close(a, b)
 
 
 @pytest.mark.parametrize("batch", BATCHES)

@@ -133,16 +133,11 @@ class PairwiseGAE(ValueEstimatorBase):
         target_params: TensorDictBase | None = None,
         time_dim: int | None = None,
         value: torch.Tensor | None = None,
-        bootstrap_value: torch.Tensor | None = None,
-        advantage: bool = True,
     ) -> TensorDictBase:
         """Write ``Â_ij`` and the TD(λ') targets into ``tensordict``.
 
         ``value``: the critic's ``V_ij(s_t)`` if the caller has just computed it (with the
         same parameters); it is otherwise computed here, with the attention weights.
-        ``bootstrap_value``: likewise its values at the boundary rows' next states
-        (:meth:`_next_value`), ``[boundary rows, M, M, 1]`` in their order.
-        ``advantage=False`` writes the targets alone (a critic-only step needs no ``Â_ij``).
         """
         keys = self.tensor_keys
         time_dim = time_dim_of(tensordict) if time_dim is None else time_dim
@@ -153,42 +148,32 @@ class PairwiseGAE(ValueEstimatorBase):
         if value is None:
             value = self._critic(tensordict, params).get(keys.value)
         if target_params is None:
-            next_value = self._next_value(
-                tensordict, value.detach(), done, time_dim, params, bootstrap_value
-            )
+            next_value = self._next_value(tensordict, value.detach(), done, time_dim, params)
         else:  # a target network: every bootstrap value comes from it
             next_value = self._next_value_all(tensordict, done, time_dim, target_params)
 
         # [*B, M, M, 1]: TD(λ) returns and GAE of r_j against V_ij for every pair
         reward = self.stream_rewards(tensordict).expand(value.shape)
         value = value.detach()
-        if advantage:
-            tensordict.set(
-                keys.advantage,
-                gae(self.gamma, self.lmbda, value, next_value, reward, done, terminated,
-                    time_dim=time_dim),
-            )
+        advantage = gae(
+            self.gamma, self.lmbda, value, next_value, reward, done, terminated, time_dim=time_dim
+        )
         value_target = td_lambda_return(
             self.gamma, self.critic_lmbda, next_value, reward, done, terminated, time_dim=time_dim
         )
+        tensordict.set(keys.advantage, advantage)
         tensordict.set(keys.value_target, value_target)
         return tensordict
 
-    def _next_value(
-        self, tensordict, value, done, time_dim, params, bootstrap_value=None
-    ) -> torch.Tensor:
+    def _next_value(self, tensordict, value, done, time_dim, params) -> torch.Tensor:
         """``V_ij(s_{t+1}, a_{t+1}^{-i})``: row t+1's value where the trajectory continues.
 
         Only the other rows (truncations, the batch's edge) need the critic, on the next
-        observation with the policy's probabilities as a soft action (``bootstrap_value``
-        if the caller has it).
+        observation with the policy's probabilities as a soft action.
         """
         keys = self.tensor_keys
         boundary = ~continues(done, time_dim)
         next_value = shift_to_next(value, time_dim).clone()
-        if bootstrap_value is not None:
-            next_value[boundary] = bootstrap_value.to(next_value.dtype)
-            return next_value
         boundary_td = tensordict.get("next")[boundary]
         next_probs = get_checked(boundary_td, keys.probs, what="next policy probabilities")
         boundary_td.set(keys.action, next_probs)

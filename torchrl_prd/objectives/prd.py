@@ -28,7 +28,6 @@ from torchrl_prd.modules.relevance import AttentionRelevance, RunningRelevance
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.relevance import relevant_pairs
-from torchrl_prd.objectives.trajectory import continues, time_dim_of
 from torchrl_prd.objectives.utils import explained_variance, get_checked
 
 __all__ = ["PRDLoss", "PRD_MODES", "credit_gate", "gated_advantage"]
@@ -412,56 +411,14 @@ class PRDLoss(CreditAssignmentLoss):
 
     # -- critic --------------------------------------------------------------------------------
 
-    def _estimate(
-        self,
-        tensordict: TensorDictBase,
-        value: torch.Tensor | None = None,
-        bootstrap_value: torch.Tensor | None = None,
-        advantage: bool = True,
-    ) -> None:
-        """Pairwise advantages (unless ``advantage=False``) and TD(λ) targets, bootstrapped
-        from the current critic (its values at the bootstrap states if given, see
-        :meth:`_critic_values_and_bootstrap`)."""
+    def _estimate(self, tensordict: TensorDictBase, value: torch.Tensor | None = None) -> None:
+        """Pairwise advantages and TD(λ) targets, bootstrapped from the current critic."""
         self.value_estimator(
             tensordict,
             params=self._cached_critic_network_params_detached,
             target_params=None,  # bootstraps from the current critic, as in the paper
             value=value,
-            bootstrap_value=bootstrap_value,
-            advantage=advantage,
         )
-
-    def _critic_values_and_bootstrap(
-        self, tensordict: TensorDictBase
-    ) -> tuple[torch.Tensor, TensorDictBase, torch.Tensor]:
-        """:meth:`_critic_values`, and the (detached) values at the states the targets
-        bootstrap from: a trajectory's next state where it does not continue, with the
-        policy's input as the soft action (:class:`PairwiseGAE`'s boundary rows), from the
-        same critic call. A frame's ``V_ij`` reads only that frame, so one call on the steps
-        and the bootstrap states gives both calls' values; it saves the second call's cost,
-        which on a critic-only minibatch of 2 episodes is mostly overhead."""
-        keys = self.tensor_keys
-        done = get_checked(tensordict, ("next", keys.done), what="done flags [*B, 1]")
-        boundary = ~continues(done, time_dim_of(tensordict))
-        in_keys = self.critic_network.in_keys
-        steps = tensordict.select(*in_keys)
-        probs = steps.get(keys.probs)
-        action = self.action_space.critic_input(
-            steps.get(keys.action), probs.shape[-1], batch_shape=probs.shape[:-1], key=keys.action
-        )
-        steps.set(keys.action, action.to(probs.dtype))
-        bootstrap = tensordict.get("next")[boundary].select(
-            *(key for key in in_keys if unravel_key(key) != unravel_key(keys.action))
-        )
-        bootstrap.set(keys.action, bootstrap.get(keys.probs))
-        n_steps = steps.numel()
-        with self.critic_network_params.to_module(self.critic_network):
-            both = self.critic_network(torch.cat([steps.reshape(-1), bootstrap]))
-        outputs = tensordict.copy()
-        for key in self.critic_network.out_keys:
-            out = both.get(key)
-            outputs.set(key, out[:n_steps].reshape(tensordict.batch_size + out.shape[1:]))
-        return outputs.get(keys.value), outputs, both.get(keys.value)[n_steps:].detach()
 
     def _critic_values(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         """``V_ij`` (with gradients into the critic), and ``tensordict`` with the critic's
@@ -487,11 +444,9 @@ class PRDLoss(CreditAssignmentLoss):
 
     def _critic_only_loss(self, tensordict, action):
         # the critic's own steps need neither the gate nor the relevance (nor update it)
-        if tensordict.get(self.tensor_keys.value_target, None) is not None:
-            value, _ = self._critic_values(tensordict)
-        else:
-            value, _, bootstrap_value = self._critic_values_and_bootstrap(tensordict)
-            self._estimate(tensordict, value, bootstrap_value, advantage=False)
+        value, _ = self._critic_values(tensordict)
+        if tensordict.get(self.tensor_keys.value_target, None) is None:
+            self._estimate(tensordict, value)
         return self.loss_critic(tensordict, value)
 
     @staticmethod
@@ -525,13 +480,12 @@ class PRDLoss(CreditAssignmentLoss):
 
     def _advantage_and_critic_loss(self, tensordict, action):
         # one critic pass serves the critic loss and, detached, the advantages and relevance
+        value, outputs = self._critic_values(tensordict)
         relevance = None
         precomputed = tensordict.get(self.tensor_keys.advantage, None) is not None
         if not precomputed:
-            value, outputs, bootstrap_value = self._critic_values_and_bootstrap(tensordict)
-            self._estimate(tensordict, value, bootstrap_value)
-        else:
-            value, outputs = self._critic_values(tensordict)  # precomputed (e.g. PPO epochs): keep the gate that came with the advantage
+            self._estimate(tensordict, value)
+        else:  # precomputed (e.g. PPO epochs): keep the gate that came with the advantage
             relevance = tensordict.get(self.tensor_keys.relevance, None)
             if relevance is None and self.tensor_keys.attention_weight in tensordict.keys(True):
                 outputs = tensordict  # the critic's outputs stored with the advantage
