@@ -117,7 +117,8 @@ def _update_on_ranks(rank, init_file, cases, out):
         except (NonFiniteLossError, ValueError) as err:
             errors.append(f"{type(err).__name__}: {err}")
     results["errors"] = errors
-    results["means"] = mean_over_ranks(run.ranks, {"a": float(rank), **({"b": 5.0} if rank else {})})
+    reported = {"a": float(rank), **({"b": 5.0} if rank else {})}  # b on rank 1 only
+    results["means"] = mean_over_ranks(run.ranks, reported)
     torch.save(results, f"{out}.rank{rank}")
     dist.destroy_process_group()
 

@@ -21,7 +21,8 @@ default ``reduction="mean"``, no mask keys, no advantage normalised over the bat
 random numbers of their own (a continuous policy's sampled entropy draws from each rank's
 stream). Adam turns a gradient that is pure float noise (one the maths makes zero, e.g. the
 query LayerNorm's bias under centred queries) into full steps whose sign follows that noise,
-so such parameters agree only to a learning rate. :class:`SingleProcess` is the same interface for one process, and does
+so such parameters agree only to a learning rate. :class:`SingleProcess` is the same interface
+for one process, and does
 exactly what the updater did before data parallelism: no communication, no weights.
 """
 from __future__ import annotations

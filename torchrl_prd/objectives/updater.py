@@ -287,7 +287,9 @@ class ActorCriticUpdater:
         if terms is not None and problem is None:
             total = sum(terms[name] for name in objective)
             (total if share == 1 else total * share).backward()
-        parameters = [p for optim in optimizers for group in optim.param_groups for p in group["params"]]
+        parameters = [
+            p for optim in optimizers for group in optim.param_groups for p in group["params"]
+        ]
         if not self.ranks.sum_gradients(parameters, finite=problem is None):
             if problem is None:
                 raise NonFiniteLossError("loss", "a loss term is not finite on another rank")

@@ -120,7 +120,7 @@ def run_cli(main: Callable[[], Any]) -> None:
     ranks after the first of a torchrun job write no run directory (:func:`rank_overrides`)."""
     global _one_line_reports
     if world_size() > 1 and {"-m", "--multirun"} & set(sys.argv):
-        sys.exit("error: a torchrun job is one run: drop -m / --multirun (or sweep without torchrun)")
+        sys.exit("error: a torchrun job is one run: drop -m / --multirun (sweeps run without it)")
     sys.argv += rank_overrides()
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
         main()
