@@ -58,3 +58,20 @@ def test_measure_runs_both_precisions_side_by_side():
         assert result["steps_per_s"] > 0 and result["update"] > 0
     assert results["fp32"]["update_flops"] == results["bf16"]["update_flops"] > 0
     assert bench.speed_ups(results)[0].endswith("x")
+
+
+critic_steps = load_benchmark("critic_steps")
+
+
+def test_critic_step_variants_compute_the_same_loss_and_restore_the_run():
+    run = build(tiny_config())
+    data = run.loss.with_policy_inputs(next(iter(run.collector)))
+    for name in critic_steps.VARIANTS:
+        shipped = run.loss.critic_loss(data)["loss_critic"]
+        with critic_steps.variant(run, name):
+            torch.testing.assert_close(run.loss.critic_loss(data)["loss_critic"], shipped)
+            fused = {group["fused"] for group in run.updater.critic_optim.param_groups}
+            assert fused == ({True} if name.endswith("fused Adam") else {None})
+            run.updater.fit_critic(data)  # every variant steps
+    assert "_critic_only_loss" not in run.loss.__dict__
+    assert {group["fused"] for group in run.updater.critic_optim.param_groups} == {True}

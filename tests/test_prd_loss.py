@@ -276,6 +276,39 @@ def test_shifted_bootstrap_equals_a_full_next_state_pass(batch, mlp_actor):
     torch.testing.assert_close(shifted, full)
 
 
+@pytest.mark.parametrize("hidden_dim", [None, 8])
+@pytest.mark.parametrize("batch", BATCHES)
+def test_critic_only_step_equals_the_joint_steps_critic_loss_and_gradient(
+    batch, hidden_dim, mlp_actor
+):
+    """The critic-only step's one critic call on the steps and the bootstrap states (truncations,
+    the batch's edge) gives the joint step's TD(λ) targets, critic loss and critic gradient."""
+    torch.manual_seed(0)
+    critic = PRDCritic(M, OBS, A, embed_dim=8, hidden_dim=hidden_dim)
+    loss = PRDLoss(mlp_actor(OBS, A), critic)
+    loss.make_value_estimator(gamma=GAMMA, lmbda=LMBDA, critic_lmbda=CRITIC_LMBDA)
+    td = make_batch(batch, M, OBS, A, ends=ENDS)
+    results = []
+    for terms_of in (loss, lambda data: loss.critic_loss(loss.with_policy_inputs(data))):
+        loss.zero_grad()
+        terms = terms_of(td)
+        terms["loss_critic"].backward()
+        grads = [p.grad.clone() for p in loss.critic_network_params.values(True, True)]
+        results.append((terms["loss_critic"].detach(), terms["explained_variance"], grads))
+    (joint, joint_ev, joint_grads), (alone, alone_ev, alone_grads) = results
+    torch.testing.assert_close(alone, joint)
+    torch.testing.assert_close(alone_ev, joint_ev)
+    for a, b in zip(alone_grads, joint_grads, strict=True):
+        torch.testing.assert_close(a, b)
+    data = loss.with_policy_inputs(td)
+    loss._values_and_targets(data)
+    reference = loss.compute_advantage(td)
+    torch.testing.assert_close(
+        data["agents", "pairwise_value_target"], reference["agents", "pairwise_value_target"]
+    )
+    assert ("agents", "pairwise_advantage") not in data.keys(True)  # no GAE in it
+
+
 @pytest.mark.parametrize("batch", BATCHES)
 def test_next_policy_read_from_next_row_equals_the_actor_on_next_observations(batch, mlp_actor):
     loss = PRDLoss(mlp_actor(OBS, A), PRDCritic(M, OBS, A, embed_dim=8))

@@ -165,19 +165,53 @@ class PairwiseGAE(ValueEstimatorBase):
         tensordict.set(keys.value_target, value_target)
         return tensordict
 
+    @torch.no_grad()
+    def value_targets(
+        self,
+        tensordict: TensorDictBase,
+        value: torch.Tensor,
+        bootstrap_value: torch.Tensor,
+        *,
+        time_dim: int | None = None,
+    ) -> torch.Tensor:
+        """The TD(λ') targets ``[*B, M, M, 1]`` alone, from values the caller computed:
+        ``value`` ``V_ij(s_t)`` and ``bootstrap_value`` the critic's values on
+        :meth:`bootstrap_inputs` ``[rows, M, M, 1]``. A critic-only step needs no ``Â_ij``,
+        and one critic call can serve both (a frame's ``V_ij`` reads only that frame)."""
+        keys = self.tensor_keys
+        time_dim = time_dim_of(tensordict) if time_dim is None else time_dim
+        done = get_checked(tensordict, ("next", keys.done), what="done flags [*B, 1]")
+        terminated = get_checked(
+            tensordict, ("next", keys.terminated), what="terminated flags [*B, 1]"
+        )
+        next_value = shift_to_next(value, time_dim).clone()
+        next_value[~continues(done, time_dim)] = bootstrap_value.to(next_value.dtype)
+        reward = self.stream_rewards(tensordict).expand(value.shape)
+        return td_lambda_return(
+            self.gamma, self.critic_lmbda, next_value, reward, done, terminated, time_dim=time_dim
+        )
+
+    def bootstrap_inputs(self, tensordict: TensorDictBase, time_dim: int) -> TensorDictBase:
+        """The next states of the rows whose trajectory does not continue in the batch
+        (truncations, the batch's edge) ``[rows]``, with the policy's input as the soft action:
+        where the targets bootstrap from a critic value the batch does not hold."""
+        keys = self.tensor_keys
+        done = get_checked(tensordict, ("next", keys.done), what="done flags [*B, 1]")
+        boundary_td = tensordict.get("next")[~continues(done, time_dim)]
+        next_probs = get_checked(boundary_td, keys.probs, what="next policy probabilities")
+        boundary_td.set(keys.action, next_probs)
+        return boundary_td
+
     def _next_value(self, tensordict, value, done, time_dim, params) -> torch.Tensor:
         """``V_ij(s_{t+1}, a_{t+1}^{-i})``: row t+1's value where the trajectory continues.
 
-        Only the other rows (truncations, the batch's edge) need the critic, on the next
+        Only the other rows (:meth:`bootstrap_inputs`) need the critic, on the next
         observation with the policy's probabilities as a soft action.
         """
-        keys = self.tensor_keys
         boundary = ~continues(done, time_dim)
         next_value = shift_to_next(value, time_dim).clone()
-        boundary_td = tensordict.get("next")[boundary]
-        next_probs = get_checked(boundary_td, keys.probs, what="next policy probabilities")
-        boundary_td.set(keys.action, next_probs)
-        next_value[boundary] = self._critic(boundary_td, params).get(keys.value)
+        boundary_td = self.bootstrap_inputs(tensordict, time_dim)
+        next_value[boundary] = self._critic(boundary_td, params).get(self.tensor_keys.value)
         return next_value
 
     def _next_value_all(self, tensordict, done, time_dim, params) -> torch.Tensor:

@@ -28,6 +28,7 @@ from torchrl_prd.modules.relevance import AttentionRelevance, RunningRelevance
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.relevance import relevant_pairs
+from torchrl_prd.objectives.trajectory import time_dim_of
 from torchrl_prd.objectives.utils import explained_variance, get_checked
 
 __all__ = ["PRDLoss", "PRD_MODES", "credit_gate", "gated_advantage"]
@@ -444,10 +445,42 @@ class PRDLoss(CreditAssignmentLoss):
 
     def _critic_only_loss(self, tensordict, action):
         # the critic's own steps need neither the gate nor the relevance (nor update it)
-        value, _ = self._critic_values(tensordict)
-        if tensordict.get(self.tensor_keys.value_target, None) is None:
-            self._estimate(tensordict, value)
+        if tensordict.get(self.tensor_keys.value_target, None) is not None:
+            value, _ = self._critic_values(tensordict)
+        else:
+            value = self._values_and_targets(tensordict)
         return self.loss_critic(tensordict, value)
+
+    def _values_and_targets(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``V_ij`` on ``tensordict``'s steps (with gradients into the critic); writes their
+        TD(λ) targets, bootstrapped from the current critic, but no ``Â_ij``.
+
+        A frame's ``V_ij`` reads only that frame, so the steps and the states the targets
+        bootstrap from go through one critic call: on a critic-only minibatch of 2 episodes
+        the second call would cost as much as the first, most of it per-call overhead
+        (``benchmarks/iteration_profile.py``)."""
+        keys = self.tensor_keys
+        estimator = self.value_estimator
+        time_dim = time_dim_of(tensordict)
+        in_keys = self.critic_network.in_keys
+        steps = tensordict.select(*in_keys)
+        probs = steps.get(keys.probs)
+        action = self.action_space.critic_input(
+            steps.get(keys.action), probs.shape[-1], batch_shape=probs.shape[:-1], key=keys.action
+        )
+        steps.set(keys.action, action.to(probs.dtype))  # the same form as a bootstrap's soft action
+        bootstrap = estimator.bootstrap_inputs(tensordict, time_dim).select(*in_keys)
+        with self.critic_network_params.to_module(self.critic_network):
+            both = self.critic_network(torch.cat([steps.reshape(-1), bootstrap])).get(keys.value)
+        n_steps = steps.numel()
+        value = both[:n_steps].reshape(tensordict.batch_size + both.shape[1:])
+        tensordict.set(
+            keys.value_target,
+            estimator.value_targets(
+                tensordict, value.detach(), both[n_steps:].detach(), time_dim=time_dim
+            ),
+        )
+        return value
 
     @staticmethod
     def value_out_of_range(value: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -51,10 +51,19 @@ class NonFiniteLossError(FloatingPointError):
 def make_optimizers(
     loss: LossModule, actor_lr: float = 1e-3, critic_lr: float = 1e-2
 ) -> tuple[torch.optim.Adam, torch.optim.Adam]:
-    """Adam on the actor's and on the critic's parameters (paper: 1e-3 and 1e-2)."""
-    actor = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=actor_lr)
-    critic = torch.optim.Adam(loss.critic_network_params.values(True, True), lr=critic_lr)
+    """Adam on the actor's and on the critic's parameters (paper: 1e-3 and 1e-2), fused where
+    the parameters allow it."""
+    actor = _adam(loss.actor_network_params.values(True, True), actor_lr)
+    critic = _adam(loss.critic_network_params.values(True, True), critic_lr)
     return actor, critic
+
+
+def _adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
+    # the fused kernel updates every tensor in one call: at small M a step is per-tensor
+    # overhead (0.25 against 0.55 ms for the M = 4 critic's 16 tensors, docs/benchmarks.md)
+    params = list(params)
+    fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=lr, fused=fused or None)
 
 
 def clipped_step(optim: torch.optim.Optimizer, max_grad_norm: float) -> None:
