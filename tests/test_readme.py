@@ -62,6 +62,6 @@ def test_the_snippet_as_printed_reaches_the_examples_relevant_sets():
     reward = torch.stack(
         [batch["next", "agents", "reward"].sum((-3, -2, -1)).mean() for batch in batches]
     ).mean().item()
-    # within one std of the example's (as printed: 0.900 / 0.997)
+    # within one std of the example's (as printed: 0.907 / 0.996)
     assert precision >= 0.91 - 0.02 and recall >= 0.99 - 0.01, (precision, recall)
     assert reward >= 6.33 - 0.13, reward
