@@ -24,15 +24,13 @@ import argparse
 import contextlib
 import statistics
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
+from example_config import example_config
 
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import build, start_batch
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 DEFAULT_ROWS = ["paired_agents:4", "collision_v1:8"]
 VARIANTS = ["two calls, GAE, Adam", "one call, Adam", "one call, fused Adam"]
 
@@ -76,12 +74,7 @@ def time_calls(fn, batches, calls: int) -> float:
 
 
 def bench_row(task: str, n_agents: int, rounds: int, calls: int) -> dict[str, tuple]:
-    overrides = [f"task.n_agents={n_agents}", "eval.interval=0", "checkpoint.interval=0",
-                 "progress_bar=false", "collector.iterations=10"]
-    if task != "paired_agents" or n_agents != 4:
-        overrides.insert(0, f"+task={task}")
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("prd_ac", overrides=overrides)
+    cfg = example_config(task, n_agents, 10)
     run = build(cfg)
     collected = iter(run.collector)
     batches = []

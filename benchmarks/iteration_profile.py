@@ -31,10 +31,9 @@ import contextlib
 import functools
 import tempfile
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
+from example_config import example_config
 from torch.profiler import profile, ProfilerActivity, record_function
 
 import torchrl_prd.objectives.updater as updater_module
@@ -42,7 +41,6 @@ from torchrl_prd.envs import known_influence_graph, task_info_keys
 from torchrl_prd.objectives import PRDLoss
 from torchrl_prd.training import build, episode_metrics, make_logger, relevance_metrics, start_batch
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 # the embedded default (M = 4, 25 steps), collision v1 at fig 2's size, paired agents at the paper's
 DEFAULT_ROWS = ["paired_agents:4", "collision_v1:8", "paired_agents:30"]
 PARTS = ["collect", "joint", "joint/forward", "joint/forward/targets", "joint/backward",
@@ -105,12 +103,7 @@ def kernel_time(event, thread: int) -> float:
 
 
 def profile_row(task: str, n_agents: int, iterations: int, extra: list[str]) -> dict:
-    overrides = [f"task.n_agents={n_agents}", "eval.interval=0", "checkpoint.interval=0",
-                 "progress_bar=false", f"collector.iterations={iterations + 1}", *extra]
-    if task != "paired_agents" or n_agents != 4:
-        overrides.insert(0, f"+task={task}")
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("prd_ac", overrides=overrides)
+    cfg = example_config(task, n_agents, iterations + 1, *extra)
     run = build(cfg)
     influence = known_influence_graph(run.env)
     info_keys = task_info_keys(cfg.task.name)

@@ -13,6 +13,8 @@ from torchrl_prd.training import build, frames_per_batch
 
 def load_benchmark(name: str):
     """``benchmarks/<name>.py`` as a module, without running its main."""
+    if str(ROOT / "benchmarks") not in sys.path:  # as when run as a script: its helpers
+        sys.path.insert(0, str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # dataclasses look their module up while the class is made

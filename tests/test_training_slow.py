@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from torchrl_prd.analysis.runs import read_scalar
@@ -66,12 +67,19 @@ def test_embedded_default_climbs_as_the_readme_says_and_holds(train, tmp_path, m
 def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatch):
     """3 840 episodes on factory (M = 9) with ActionTestRelevance (algorithm=prd_ac_action):
     the evidence ranks every supplier of an assembler above every other pair, where the
-    attention's AUC is 0.47-0.88. Seeds 0-4 ended at evidence AUC 0.95-1.00, seed 0 at 1.00
-    (docs/results.md, relevance that tests actions)."""
+    attention's AUC is 0.47-0.88. With one thread, as the documented runs, seeds 0-4 ended at
+    evidence AUC 0.96-1.00 and recall 0.78-1.00, seed 0 at 0.96 / 1.00 (docs/results.md,
+    relevance that tests actions). One thread pins the trajectory: at two, seed 0's reductions
+    round differently and it ends at AUC 0.90 and recall 0.33, below the five seeds' range."""
     monkeypatch.chdir(tmp_path)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("prd_ac", overrides=["+task=factory", "algorithm=prd_ac_action",
                                             *CPU_SCALE])
-    train(cfg)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(cfg)
+    finally:
+        torch.set_num_threads(threads)
     assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.9
