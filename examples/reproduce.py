@@ -6,6 +6,7 @@
     python examples/reproduce.py relevance [...]      # relevant-set recovery plots
     python examples/reproduce.py paired30 [...]       # PRD vs Shared at M = 30, long runs + Fig. 4
     python examples/reproduce.py baselines [...]      # PRD-AC, prd_ppo, MAPPO, IPPO: a table
+    python examples/reproduce.py variants [...]       # why our Fig. 2 differs: task variants, scale
     python examples/reproduce.py table SUMMARY.csv --out TABLE.md  # a summary CSV as a table
     python examples/reproduce.py fig2 --dry-run        # print the commands only
     python examples/reproduce.py fig2 --tasks paired_agents,factory --algorithms prd_ac,shared_ac
@@ -21,7 +22,12 @@ episodes (3 seeds at CPU scale), then the gradient-variance ratio along the Shar
 ``baselines`` is self-contained too: PRD-AC and ``prd_ppo`` next to the users' baselines MAPPO
 and IPPO (TorchRL's ClipPPOLoss, same actor) on the paper's tasks and two tasks from outside
 (VMAS navigation, PettingZoo/mpe2 simple_spread), ending in ``baselines.md``: final team reward,
-mean ± std across seeds, one row per task and one column per algorithm.
+mean ± std across seeds, one row per task and one column per algorithm. ``variants`` (self-
+contained) runs PRD-AC, Shared-AC and Greedy-AC where our Fig. 2 and the paper's differ:
+collision v3 at the paper's 24 agents with our and the published indexing, social dilemma at
+its 32 agents in both layouts, collision v1 and v2 at 4x the episodes, and the six tasks with
+the paper's update schedule (about one actor step per episode); one sweep directory and one
+figure per experiment (``docs/results.md``, "Why our Fig. 2 differs from the paper's").
 
 Scales (``docs/results.md`` lists the exact numbers):
 
@@ -58,7 +64,10 @@ BASELINE_TASKS = [*FIG2_TASKS, "vmas/navigation", "pettingzoo/simple_spread"]
 BASELINE_ALGORITHMS = "prd_ac,prd_ppo,mappo,ippo"
 # the external tasks at their own default sizes, written out so that runs group by size
 EXTERNAL_SIZES = {"vmas/navigation": 4, "pettingzoo/simple_spread": 3}
-FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30", "baselines")
+FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30", "baselines", "variants")
+VARIANT_ALGORITHMS = "prd_ac,shared_ac,greedy_ac"
+# the paper's update schedule: 32 joint steps per 32-episode batch, PPO's ratio clip
+PAPER_SCHEDULE = ("algorithm.minibatches=32", "algorithm.clip_epsilon=0.2")
 RELEVANCE_METRICS = ("precision", "recall", "influencer_mass", "top1_accuracy", "set_size")
 # algorithms outside the PRD family: no ε schedule to rescale (conf/algorithm/coma*.yaml,
 # mappo.yaml, ippo.yaml)
@@ -154,7 +163,41 @@ def commands(figure: str, scale: dict, out: Path, tasks: list[str] | None = None
             [sys.executable, str(Path(__file__).resolve()), "table", str(summary),
              "--out", str(runs / "baselines.md")],
         ]
+    if figure == "variants":
+        return variant_commands(scale, out / "variants", tasks, algorithms or VARIANT_ALGORITHMS)
     raise SystemExit(f"unknown figure {figure!r}; choose one of {FIGURES}")
+
+
+def variant_commands(scale: dict, out: Path, tasks: list[str] | None, algorithms: str):
+    """``variants``' experiments, each in its own sweep directory (variants of one task share
+    its name, which names the runs' directories), each followed by its figure."""
+    # 4x the CPU scale's episodes (the paper scale's 30 000 are more already)
+    longer = {**scale, "iterations": max(scale["iterations"], 4 * SCALES["cpu"]["iterations"])}
+    experiments = [  # (name, task, scale, extra overrides)
+        ("collision_v3_24", "collision_v3", {**scale, "v3": 24}, ()),
+        ("collision_v3_24_name_digit", "collision_v3_name_digit", {**scale, "v3": 24}, ()),
+        ("social_dilemma_32", "social_dilemma", scale, ("task.n_agents=32",)),
+        ("social_dilemma_32_paper2022", "social_dilemma_paper2022", scale, ()),
+        ("collision_v1_4x", "collision_v1", longer, ()),
+        ("collision_v2_4x", "collision_v2", longer, ()),
+        *((f"{task}_paper_schedule", task, scale, PAPER_SCHEDULE) for task in FIG2_TASKS),
+    ]
+    wanted = set(tasks) if tasks else None
+    result = []
+    for name, task, experiment_scale, extra in experiments:
+        if wanted is not None and task.removesuffix("_name_digit").removesuffix(
+            "_paper2022"
+        ) not in wanted:
+            continue
+        runs = out / name
+        if task == "collision_v3_name_digit":  # task_size knows the plain task's size only
+            extra = (f"task.n_agents={experiment_scale['v3']}", *extra)
+        result += [
+            *train_commands(task, algorithms, experiment_scale, runs, *extra),
+            plot_command(str(runs), "--out", str(runs / f"{name}.png"),
+                         "--csv", str(runs / f"{name}_summary.csv"), "--smooth", "5"),
+        ]
+    return result
 
 
 def summary_table(rows: list[dict[str, str]]) -> str:

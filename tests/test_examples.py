@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY, tiny_config
+from conftest import TINY, load_example, tiny_config
 from omegaconf import OmegaConf
 
 from torchrl_prd.training import (
@@ -223,3 +223,34 @@ def test_reproduce_fig4_before_fig2_says_so_in_one_line(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     line, = proc.stderr.strip().splitlines()
     assert "fig4 reads fig2's runs" in line and "run `reproduce.py fig2 --scale cpu` first" in line
+
+
+def test_reproduce_variants_runs_each_experiment_in_its_own_sweep_with_its_options(tmp_path):
+    reproduce = load_example("reproduce")
+    commands = reproduce.commands("variants", reproduce.SCALES["cpu"], tmp_path)
+    trains = [command for command in commands if command[1].endswith("prd_ac.py")]
+    by_sweep = {}
+    for command in trains:
+        sweep = next(arg for arg in command if arg.startswith("hydra.sweep.dir="))
+        assert sweep not in by_sweep  # variants of one task share its name: never one sweep
+        by_sweep[sweep.rsplit("/", 1)[-1]] = command
+    assert len(by_sweep) == 6 + len(reproduce.FIG2_TASKS)
+    for name in ("collision_v3_24", "collision_v3_24_name_digit"):
+        assert by_sweep[name].count("task.n_agents=24") == 1
+    assert "+task=collision_v3_name_digit" in by_sweep["collision_v3_24_name_digit"]
+    assert "task.n_agents=32" in by_sweep["social_dilemma_32"]
+    assert not any(arg.startswith("task.n_agents") for arg in
+                   by_sweep["social_dilemma_32_paper2022"])  # its config's 32
+    for name in ("collision_v1_4x", "collision_v2_4x"):
+        assert "collector.iterations=480" in by_sweep[name]
+    for task in reproduce.FIG2_TASKS:
+        command = by_sweep[f"{task}_paper_schedule"]
+        assert {"algorithm.minibatches=32", "algorithm.clip_epsilon=0.2"} <= set(command)
+        assert "collector.iterations=120" in command
+    assert all("algorithm=prd_ac,shared_ac,greedy_ac" in command for command in trains)
+    plots = [command for command in commands if command[1].endswith("plot.py")]
+    assert len(plots) == len(trains)
+    only_v3 = reproduce.commands("variants", reproduce.SCALES["cpu"], tmp_path, ["collision_v3"])
+    assert sorted(arg.rsplit("/", 1)[-1] for c in only_v3 for arg in c
+                  if arg.startswith("hydra.sweep.dir=")) == [
+        "collision_v3_24", "collision_v3_24_name_digit", "collision_v3_paper_schedule"]
