@@ -458,7 +458,7 @@ class PRDLoss(CreditAssignmentLoss):
         A frame's ``V_ij`` reads only that frame, so the steps and the states the targets
         bootstrap from go through one critic call: on a critic-only minibatch of 2 episodes
         the second call would cost as much as the first, most of it per-call overhead
-        (``benchmarks/iteration_profile.py``)."""
+        (``benchmarks/critic_steps.py``)."""
         keys = self.tensor_keys
         estimator = self.value_estimator
         time_dim = time_dim_of(tensordict)
