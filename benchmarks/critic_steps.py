@@ -51,9 +51,10 @@ def two_call_critic_only_loss(loss: PRDLoss):
 def variant(run, name: str):
     """The run's loss and critic optimiser as in ``name``, restored afterwards."""
     loss, updater = run.loss, run.updater
-    optim = updater.critic_optim
+    groups = updater.critic_optim.param_groups
+    shipped = [(group["fused"], group["foreach"]) for group in groups]
     fused = name.endswith("fused Adam")
-    for group in optim.param_groups:
+    for group in groups:
         group["fused"] = fused or None
         group["foreach"] = False if not fused else None
     if name.startswith("two calls"):
@@ -62,8 +63,8 @@ def variant(run, name: str):
         yield
     finally:
         loss.__dict__.pop("_critic_only_loss", None)
-        for group in optim.param_groups:
-            group["fused"], group["foreach"] = True, None
+        for group, (group_fused, group_foreach) in zip(groups, shipped):
+            group["fused"], group["foreach"] = group_fused, group_foreach
 
 
 def time_calls(fn, batches, calls: int) -> float:

@@ -184,8 +184,7 @@ class PairwiseGAE(ValueEstimatorBase):
         terminated = get_checked(
             tensordict, ("next", keys.terminated), what="terminated flags [*B, 1]"
         )
-        next_value = shift_to_next(value, time_dim).clone()
-        next_value[~continues(done, time_dim)] = bootstrap_value.to(next_value.dtype)
+        next_value = _bootstrapped_next_value(value, bootstrap_value, done, time_dim)
         reward = self.stream_rewards(tensordict).expand(value.shape)
         return td_lambda_return(
             self.gamma, self.critic_lmbda, next_value, reward, done, terminated, time_dim=time_dim
@@ -208,11 +207,9 @@ class PairwiseGAE(ValueEstimatorBase):
         Only the other rows (:meth:`bootstrap_inputs`) need the critic, on the next
         observation with the policy's probabilities as a soft action.
         """
-        boundary = ~continues(done, time_dim)
-        next_value = shift_to_next(value, time_dim).clone()
         boundary_td = self.bootstrap_inputs(tensordict, time_dim)
-        next_value[boundary] = self._critic(boundary_td, params).get(self.tensor_keys.value)
-        return next_value
+        bootstrap_value = self._critic(boundary_td, params).get(self.tensor_keys.value)
+        return _bootstrapped_next_value(value, bootstrap_value, done, time_dim)
 
     def _next_value_all(self, tensordict, done, time_dim, params) -> torch.Tensor:
         keys = self.tensor_keys
@@ -231,3 +228,11 @@ class PairwiseGAE(ValueEstimatorBase):
     def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
         """TD(λ') targets only; see :meth:`forward`."""
         return self.forward(tensordict, params=target_params).get(self.tensor_keys.value_target)
+
+
+def _bootstrapped_next_value(value, bootstrap_value, done, time_dim) -> torch.Tensor:
+    """``V(s_{t+1})``: row t+1's ``value`` where the trajectory continues, else the critic's
+    ``bootstrap_value`` on :meth:`PairwiseGAE.bootstrap_inputs` (in their order)."""
+    next_value = shift_to_next(value, time_dim).clone()
+    next_value[~continues(done, time_dim)] = bootstrap_value.to(next_value.dtype)
+    return next_value
