@@ -66,20 +66,28 @@ def test_the_critic_section_mirrors_the_critic_constructor():
 
 
 def test_the_relevance_section_mirrors_the_estimator_constructor():
-    """algorithm.relevance (less its estimator's name) is passed to ActionTestRelevance as
-    keyword arguments, at the library's defaults; each name in the choices builds."""
+    """algorithm.relevance (less its estimator's name) holds the estimators' keyword arguments
+    at the library's defaults: ActionTestRelevance's, and ActionEffectRelevance's (its network
+    and fit under ``effect``, ``fit_lr`` for ``lr``)."""
     import dataclasses
     import inspect
 
+    from torchrl_prd.modules.action_effect import ActionEffectRelevance
     from torchrl_prd.modules.relevance import ActionTestRelevance, RELEVANCE_ESTIMATORS
-    from torchrl_prd.training.schema import RelevanceConfig
+    from torchrl_prd.training.schema import ActionEffectConfig, RelevanceConfig
 
-    parameters = inspect.signature(ActionTestRelevance).parameters
+    test = inspect.signature(ActionTestRelevance).parameters
+    effect = inspect.signature(ActionEffectRelevance).parameters
     recipe = tiny_config().algorithm.relevance
     for field in dataclasses.fields(RelevanceConfig):
-        if field.name != "estimator":
-            assert recipe[field.name] == parameters[field.name].default, field.name
-    assert set(RELEVANCE_ESTIMATORS) == {"attention", "action_test"}
+        if field.name not in ("estimator", "effect"):
+            assert recipe[field.name] == test[field.name].default, field.name
+    for name in ("smoothing", "min_action_variance"):
+        assert recipe[name] == effect[name].default, name
+    for field in dataclasses.fields(ActionEffectConfig):
+        argument = {"fit_lr": "lr"}.get(field.name, field.name)
+        assert recipe.effect[field.name] == effect[argument].default, field.name
+    assert set(RELEVANCE_ESTIMATORS) == {"attention", "action_test", "action_effect"}
 
 
 def test_an_unknown_relevance_estimator_is_named():

@@ -7,6 +7,7 @@ collected batch, with the critic's own minibatch steps) and :func:`load_policy` 
 team.
 """
 from torchrl_prd.modules import (
+    ActionEffectRelevance,
     ActionTestRelevance,
     AttentionRelevance,
     COMACritic,
@@ -38,6 +39,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'torchrl_prd' has no attribute {name!r}")
 
 __all__ = [
+    "ActionEffectRelevance",
     "ActionTestRelevance",
     "AttentionRelevance",
     "ActorCriticUpdater",

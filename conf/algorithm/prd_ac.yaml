@@ -14,8 +14,15 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   relative: 0.2         # ρ: j ∈ R_i also needs w_ij ≥ ρ max_k w_kj; 0: the paper's rule
 relevance:               # the estimator of how much agent i's action matters to stream j
   estimator: attention  # attention: the critic's w_ij (paper) | action_test: a running z-test of
-                        # Â_ij against agent i's centred action (ActionTestRelevance)
+                        # Â_ij against agent i's centred action (ActionTestRelevance) |
+                        # action_effect: a pairwise network fitted to it (ActionEffectRelevance)
   state_conditioned: true   # action_test: the action crossed with agent i's observation
-  smoothing: 0.95       # action_test: per-batch decay of the evidence (~20 batches)
-  min_action_variance: 0.05  # action_test: an agent's rows are frozen below this action variance
+  smoothing: 0.95       # action_test, action_effect: per-batch decay of the estimate (~20 batches)
+  min_action_variance: 0.05  # action_test, action_effect: an agent's rows are frozen below it
   alpha: 0.05           # action_test: family-wise level of the significance over the M² pairs
+  effect:               # action_effect: the effect network and its fit
+    hidden: 64
+    fit_steps: 16       # Adam steps per batch
+    minibatch_frames: 256
+    fit_lr: 0.003
+    weight_decay: 0.0001

@@ -14,6 +14,9 @@ here.
 - :class:`ActionTestRelevance` tests actions: a running z-test of the pairwise advantage
   ``Â_ij`` against agent i's centred action, a randomised experiment because decentralised
   actions are drawn independently given the state.
+- :class:`~torchrl_prd.modules.action_effect.ActionEffectRelevance` tests actions by a
+  regression: a pairwise network, shared by the pairs, fitted to ``Â_ij`` against agent i's
+  centred action.
 
 An estimator that learns across batches subclasses :class:`RunningRelevance` (like TorchRL's
 ``VecNorm``, a running estimate in buffers): its forward gates a batch with the estimate of the
@@ -35,7 +38,7 @@ from torchrl_prd.modules.action_spaces import onehot_actions
 __all__ = ["ActionTestRelevance", "AttentionRelevance", "RELEVANCE_ESTIMATORS", "RunningRelevance"]
 
 #: the estimators by name (the training config's ``algorithm.relevance.estimator``)
-RELEVANCE_ESTIMATORS = ("attention", "action_test")
+RELEVANCE_ESTIMATORS = ("attention", "action_test", "action_effect")
 
 
 class AttentionRelevance(TensorDictModuleBase):

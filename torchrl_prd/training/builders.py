@@ -14,6 +14,7 @@ from torchrl.objectives import ClipPPOLoss, LossModule, SoftUpdate, ValueEstimat
 from torchrl_prd.distributed import DataParallel
 from torchrl_prd.envs import make_env
 from torchrl_prd.modules import COMACritic, COMAIndivCritic, make_prd_actor, PRDCritic
+from torchrl_prd.modules.action_effect import ActionEffectRelevance
 from torchrl_prd.modules.relevance import ActionTestRelevance
 from torchrl_prd.objectives import (
     ActorCriticUpdater,
@@ -86,10 +87,19 @@ def make_relevance_estimator(relevance: DictConfig, env: EnvBase):
     default, the critic's attention."""
     if relevance.estimator == "attention":
         return None
-    options = {k: v for k, v in relevance.items() if k != "estimator"}
-    return ActionTestRelevance(
-        env_dims(env)[0], continuous_actions=has_continuous_actions(env), **options
-    )
+    n_agents, obs_dim, n_actions = env_dims(env)
+    continuous = has_continuous_actions(env)
+    if relevance.estimator == "action_effect":
+        effect = relevance.effect
+        return ActionEffectRelevance(
+            n_agents, obs_dim, n_actions, continuous_actions=continuous,
+            smoothing=relevance.smoothing, min_action_variance=relevance.min_action_variance,
+            hidden=effect.hidden, fit_steps=effect.fit_steps,
+            minibatch_frames=effect.minibatch_frames, lr=effect.fit_lr,
+            weight_decay=effect.weight_decay,
+        )
+    options = {k: v for k, v in relevance.items() if k not in ("estimator", "effect")}
+    return ActionTestRelevance(n_agents, continuous_actions=continuous, **options)
 
 
 def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:

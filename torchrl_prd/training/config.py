@@ -48,7 +48,8 @@ AT_LEAST = {
     "collector.num_workers": 1, "collector.iterations": 1, "algorithm.epochs": 1,
     "algorithm.minibatches": 1, "algorithm.relevance_threshold.episodes": 0,
     "optim.critic_minibatch_episodes": 0, "eval.interval": 0, "eval.episodes": 0,
-    "checkpoint.interval": 0,
+    "checkpoint.interval": 0, "algorithm.relevance.effect.hidden": 1,
+    "algorithm.relevance.effect.fit_steps": 1, "algorithm.relevance.effect.minibatch_frames": 1,
 }
 _UNIT: tuple[str, Callable[[float], bool]] = ("lie in [0, 1]", lambda v: 0 <= v <= 1)
 _POSITIVE: tuple[str, Callable[[float], bool]] = ("be > 0", lambda v: v > 0)
@@ -64,6 +65,8 @@ RANGES = {
     "algorithm.relevance.smoothing": ("be in [0, 1)", lambda v: 0 <= v < 1),
     "algorithm.relevance.min_action_variance": ("be >= 0", lambda v: v >= 0),
     "algorithm.relevance.alpha": ("be in (0, 1)", lambda v: 0 < v < 1),
+    "algorithm.relevance.effect.fit_lr": _POSITIVE,
+    "algorithm.relevance.effect.weight_decay": ("be >= 0", lambda v: v >= 0),
     "algorithm.target_update_tau": ("be in (0, 1]", lambda v: 0 < v <= 1),
     "model.prd_critic.null_floor": ("be in [0, 0.5)", lambda v: 0 <= v < 0.5),
     "optim.actor_lr": _POSITIVE,

@@ -89,12 +89,22 @@ class ThresholdScheduleConfig:
 
 
 @dataclass
+class ActionEffectConfig:
+    hidden: int = MISSING  # the width of the pairwise effect network
+    fit_steps: int = MISSING  # its Adam steps per batch
+    minibatch_frames: int = MISSING  # frames per step
+    fit_lr: float = MISSING  # Adam's step size
+    weight_decay: float = MISSING  # AdamW's decay
+
+
+@dataclass
 class RelevanceConfig:
     estimator: str = MISSING  # whose relevance gates the credit: one of RELEVANCE_ESTIMATORS
     state_conditioned: bool = MISSING  # action_test: c_i ⊗ [1, o_i] (true) or c_i alone
-    smoothing: float = MISSING  # action_test: the per-batch decay β of the evidence
-    min_action_variance: float = MISSING  # action_test: rows of agents below it are frozen
+    smoothing: float = MISSING  # action_test, action_effect: the per-batch decay β
+    min_action_variance: float = MISSING  # action_test, action_effect: rows below it frozen
     alpha: float = MISSING  # action_test: the family-wise level over the M² pairs
+    effect: ActionEffectConfig = field(default_factory=ActionEffectConfig)  # action_effect
 
 
 @dataclass

@@ -1,0 +1,220 @@
+"""ActionEffectRelevance: a pairwise network fitted to Â_ij against agent i's centred action."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import make_actor, make_batch, PerAgentLogits
+from tensordict import TensorDict
+from test_action_test_relevance import A, SUPPLY, toy_batch
+
+from torchrl_prd import ActionEffectRelevance, ActorCriticUpdater, PRDCritic, PRDLoss
+from torchrl_prd.objectives.relevance import attention_recovery
+
+M, OBS = SUPPLY.shape[0], 2
+
+
+def as_td(observation, action, probs, advantage):
+    return TensorDict(
+        {("agents", "observation"): observation, ("agents", "action"): action,
+         ("agents", "probs"): probs, ("agents", "pairwise_advantage"): advantage},
+        batch_size=observation.shape[:2],
+    )
+
+
+def randomised(estimator):
+    """The estimator with every parameter and statistic random (F = 0 at construction)."""
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        for parameter in estimator.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=g))
+        estimator.observation_mean.copy_(torch.randn(OBS, generator=g))
+        estimator.observation_var.copy_(torch.rand(OBS, generator=g) + 0.5)
+    return estimator
+
+
+def test_the_effect_and_the_fit_loss_match_a_naive_loop():
+    estimator = randomised(ActionEffectRelevance(M, OBS, A, hidden=5))
+    observation, action, probs, advantage = toy_batch(2, 3, generator=torch.Generator())
+    frames = observation.flatten(0, 1)
+    centred = (torch.nn.functional.one_hot(action, A).float() - probs).flatten(0, 1)
+    target = advantage[..., 0].flatten(0, 1)
+    std = estimator.observation_var.sqrt()
+    effect = torch.zeros(len(frames), M, M, A)
+    loss = 0.0
+    for n in range(len(frames)):
+        for i in range(M):
+            for j in range(M):
+                o_i = (frames[n, i] - estimator.observation_mean) / std
+                o_j = (frames[n, j] - estimator.observation_mean) / std
+                pair = (estimator.source(o_i) + estimator.source_id[i]
+                        + estimator.target(o_j) + estimator.target_id[j])
+                effect[n, i, j] = estimator.head(torch.relu(pair))
+                predicted = (centred[n, i] * effect[n, i, j]).sum()
+                loss = loss + (predicted - target[n, i, j]) ** 2
+    torch.testing.assert_close(estimator.effect(frames), effect)
+    torch.testing.assert_close(
+        estimator.fit_loss(frames, centred, target), loss / (len(frames) * M * M)
+    )
+    size = estimator.effect_size(frames)
+    torch.testing.assert_close(size, (effect - effect.mean(-1, keepdim=True)).pow(2).mean(-1))
+
+
+def test_it_finds_the_supplier_and_not_the_reverse():
+    """Asymmetric: agent 0's action moves stream 1, agent 1's does not move stream 0; the
+    supplier's pairs rank above every pair without influence (3 seeds)."""
+    for seed in range(3):
+        torch.manual_seed(seed)
+        g = torch.Generator().manual_seed(seed + 10)
+        estimator = ActionEffectRelevance(M, OBS, A)
+        for _ in range(10):
+            estimator(as_td(*toy_batch(generator=g, effect=1.0)))
+        relevance = estimator.relevance()
+        assert attention_recovery(relevance[None], SUPPLY)["influence_auc"] == 1.0, relevance
+        assert relevance[0, 1] > relevance[1, 0], relevance
+        assert torch.equal(relevance.amax(0), torch.ones(M))  # each stream's strongest is 1
+
+
+def test_without_influence_nothing_is_learned_beyond_noise():
+    """No action pays anything: the fitted effects stay a small share of the advantage's
+    variance, and nothing separates the pairs the toy calls supply edges."""
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(3)
+    estimator = ActionEffectRelevance(M, OBS, A)
+    for _ in range(10):
+        estimator(as_td(*toy_batch(generator=g, effect=0.0)))
+    assert estimator.effect_mean.max() < 0.05, estimator.effect_mean  # of a unit variance
+    with_effect = ActionEffectRelevance(M, OBS, A)
+    torch.manual_seed(0)
+    for _ in range(10):
+        with_effect(as_td(*toy_batch(generator=g, effect=1.0)))
+    assert with_effect.effect_mean[SUPPLY].min() > 3 * estimator.effect_mean.max()
+
+
+def test_before_any_batch_every_pair_is_relevant_and_reading_does_not_fit():
+    estimator = ActionEffectRelevance(M, OBS, A)
+    assert torch.equal(estimator.relevance(), torch.ones(M, M))
+    td = as_td(*toy_batch(4, 5, generator=torch.Generator().manual_seed(0)))
+    before = {k: v.clone() for k, v in estimator.state_dict().items() if k != "_extra_state"}
+    with estimator.frozen():
+        relevance = estimator(td.select(("agents", "observation"))).get(("agents", "relevance"))
+    assert torch.equal(relevance, torch.ones(4, 5, M, M))
+    after = estimator.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    out = estimator(td).get(("agents", "relevance"))
+    assert torch.equal(out, torch.ones(4, 5, M, M))  # the batch is gated before the fit
+    assert not torch.equal(estimator.relevance(), torch.ones(M, M))
+
+
+def test_a_near_deterministic_agent_keeps_its_rows():
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(4)
+    estimator = ActionEffectRelevance(M, OBS, A, min_action_variance=0.05)
+    for _ in range(3):
+        estimator(as_td(*toy_batch(generator=g, effect=1.0)))
+    before = estimator.effect_mean.clone()
+    observation, action, probs, advantage = toy_batch(generator=g, effect=1.0)
+    probs = probs.clone()
+    probs[..., 0, :] = torch.nn.functional.one_hot(action[..., 0], A).float()  # agent 0 decided
+    estimator(as_td(observation, action, probs, advantage))
+    torch.testing.assert_close(estimator.effect_mean[0], before[0])
+    assert not torch.allclose(estimator.effect_mean[1:], before[1:])
+    assert torch.equal(estimator.count, torch.tensor([3.0, 4.0, 4.0]))
+
+
+def test_continuous_actions_read_the_effect_of_a_unit_of_action():
+    torch.manual_seed(0)
+    estimator = randomised(ActionEffectRelevance(M, OBS, 2, continuous_actions=True))
+    observation = torch.randn(6, 4, M, OBS)
+    effect = estimator.effect(observation)
+    torch.testing.assert_close(estimator.effect_size(observation), effect.pow(2).sum(-1))
+    action, mean = torch.randn(6, 4, M, 2), torch.zeros(6, 4, M, 2)
+    estimator(as_td(observation, action, mean, torch.randn(6, 4, M, M, 1)))
+    assert estimator.count.eq(1).all()
+
+
+def test_the_fit_resumes_exactly_from_a_checkpoint():
+    """The optimiser's moments travel in the state dict: a restored estimator fits the next
+    batch as the original does."""
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(5)
+    estimator = ActionEffectRelevance(M, OBS, A)
+    estimator(as_td(*toy_batch(generator=g)))
+    restored = ActionEffectRelevance(M, OBS, A)
+    restored.load_state_dict(estimator.state_dict())
+    batch = as_td(*toy_batch(generator=g))
+    torch.manual_seed(1)
+    estimator(batch.clone())
+    torch.manual_seed(1)
+    restored(batch.clone())
+    torch.testing.assert_close(restored.effect_mean, estimator.effect_mean)
+    torch.testing.assert_close(restored.head.weight, estimator.head.weight)
+
+
+def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
+    """Two ranks holding identical shares: statistics and gradients summed over them and
+    divided by their number give the single process's fit (up to the unbiased variance's
+    2N − 1 against N − 1 samples)."""
+    g = torch.Generator().manual_seed(6)
+    batches = [as_td(*toy_batch(generator=g)) for _ in range(2)]
+    fits = []
+    for ranks in (None, lambda tensor: 2 * tensor):
+        torch.manual_seed(0)
+        estimator = ActionEffectRelevance(M, OBS, A)
+        estimator.sum_over_ranks = ranks
+        for batch in batches:
+            estimator(batch.clone())
+        fits.append(estimator)
+    torch.testing.assert_close(fits[1].effect_mean, fits[0].effect_mean, rtol=1e-2, atol=1e-4)
+    torch.testing.assert_close(fits[1].head.weight, fits[0].head.weight, rtol=1e-2, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"hidden": 0}, "hidden"),
+        ({"fit_steps": 0}, "fit_steps"),
+        ({"minibatch_frames": 1.5}, "minibatch_frames"),
+        ({"lr": 0.0}, "lr"),
+        ({"weight_decay": -1.0}, "weight_decay"),
+        ({"smoothing": 1.0}, "smoothing"),
+        ({"min_action_variance": -1.0}, "min_action_variance"),
+    ],
+)
+def test_bad_options_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ActionEffectRelevance(M, OBS, A, **kwargs)
+
+
+def test_bad_inputs_are_named():
+    estimator = ActionEffectRelevance(M, OBS, A)
+    observation, action, probs, advantage = toy_batch(4, 5)
+    with pytest.raises(ValueError, match="pairwise advantage"):
+        estimator.update(observation, action, probs, advantage[..., 0, :])
+    with pytest.raises(ValueError, match=r"observation.*\[\*B, 3, 2\]"):
+        estimator.effect(observation[..., :1])
+
+
+def test_in_the_loss_only_its_own_parameters_learn_once_per_batch():
+    """The joint step fits it once; its fit leaves no gradient on the actor or the critic, the
+    critic's and actor's steps leave none on it; reading the loss's relevance does not fit."""
+    torch.manual_seed(0)
+    obs_dim = 4
+    estimator = ActionEffectRelevance(M, obs_dim, A, fit_steps=2)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, obs_dim, A, embed_dim=8),
+                   relevance_estimator=estimator)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
+    td = make_batch((4, 6), M, obs_dim, A)
+    loss.compute_advantage(td)
+    networks = list(loss.actor_network_params.values(True, True)) + list(
+        loss.critic_network_params.values(True, True)
+    )
+    assert all(p.grad is None for p in networks)
+    assert estimator.count.eq(1).all()
+    head = estimator.head.weight.detach().clone()
+    ActorCriticUpdater(loss, critic_minibatch_episodes=1)(td)
+    assert estimator.count.eq(2).all()  # once for the batch, not per critic step
+    assert not torch.equal(estimator.head.weight, head)
+    fitted = estimator.head.weight.detach().clone()
+    relevance = loss.relevance(td)
+    torch.testing.assert_close(relevance, estimator.relevance().expand(4, 6, M, M))
+    assert torch.equal(estimator.head.weight, fitted) and estimator.count.eq(2).all()
