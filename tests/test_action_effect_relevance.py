@@ -1,4 +1,5 @@
-"""ActionEffectRelevance: a pairwise network fitted to Â_ij against agent i's centred action."""
+"""ActionEffectRelevance: a pairwise network fitted to Â_ij against agent i's centred action,
+its predictions tested on the next batch."""
 from __future__ import annotations
 
 import pytest
@@ -8,7 +9,7 @@ from tensordict import TensorDict
 from test_action_test_relevance import A, SUPPLY, toy_batch
 
 from torchrl_prd import ActionEffectRelevance, ActorCriticUpdater, PRDCritic, PRDLoss
-from torchrl_prd.objectives.relevance import attention_recovery
+from torchrl_prd.objectives.relevance import attention_recovery, relevant_pairs
 
 M, OBS = SUPPLY.shape[0], 2
 
@@ -55,39 +56,77 @@ def test_the_effect_and_the_fit_loss_match_a_naive_loop():
     torch.testing.assert_close(
         estimator.fit_loss(frames, centred, target), loss / (len(frames) * M * M)
     )
-    size = estimator.effect_size(frames)
-    torch.testing.assert_close(size, (effect - effect.mean(-1, keepdim=True)).pow(2).mean(-1))
+
+
+def test_the_evidence_matches_a_naive_loop():
+    """After a first (fitting) batch, each batch adds u_ij = Σ_t c_i·F_ij(s_t) / ρ_ij · Â_ij,t
+    per trajectory, with the network as the batches before left it; z = √n_eff mean / std."""
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(8)
+    estimator = ActionEffectRelevance(M, OBS, A, smoothing=0.7, fit_steps=2)
+    estimator(as_td(*toy_batch(6, 4, generator=g)))  # the first batch only fits
+    assert estimator.count.sum() == 0 and torch.isnan(estimator.statistic()).all()
+    sums, sums_sq, count, count_sq = torch.zeros(M, M), torch.zeros(M, M), 0.0, 0.0
+    for _ in range(3):
+        observation, action, probs, advantage = toy_batch(6, 4, generator=g)
+        std = (estimator.observation_var.clamp_min(1e-8)).sqrt()
+        mean = estimator.observation_mean.clone()
+        prediction = torch.zeros(6, 4, M, M)
+        for e in range(6):
+            for t in range(4):
+                for i in range(M):
+                    for j in range(M):
+                        o_i = (observation[e, t, i] - mean) / std
+                        o_j = (observation[e, t, j] - mean) / std
+                        with torch.no_grad():
+                            pair = (estimator.source(o_i) + estimator.source_id[i]
+                                    + estimator.target(o_j) + estimator.target_id[j])
+                            effect = estimator.head(torch.relu(pair))
+                        c = torch.nn.functional.one_hot(action[e, t, i], A).float() - probs[e, t, i]
+                        prediction[e, t, i, j] = (c * effect).sum()
+        rho = prediction.pow(2).mean((0, 1)).sqrt()
+        u = (prediction / rho * advantage[..., 0]).sum(1)  # [trajectories, M, M]
+        sums, sums_sq = 0.7 * sums + u.sum(0), 0.7 * sums_sq + u.pow(2).sum(0)
+        count, count_sq = 0.7 * count + 6, 0.49 * count_sq + 6
+        estimator(as_td(observation, action, probs, advantage))
+    n_eff = count**2 / count_sq
+    mean_u = sums / count
+    var = (sums_sq / count - mean_u**2) * n_eff / (n_eff - 1)
+    torch.testing.assert_close(estimator.statistic(), n_eff**0.5 * mean_u / var.sqrt(),
+                               rtol=1e-4, atol=1e-4)
 
 
 def test_it_finds_the_supplier_and_not_the_reverse():
-    """Asymmetric: agent 0's action moves stream 1, agent 1's does not move stream 0; the
-    supplier's pairs rank above every pair without influence (3 seeds)."""
-    for seed in range(3):
-        torch.manual_seed(seed)
-        g = torch.Generator().manual_seed(seed + 10)
-        estimator = ActionEffectRelevance(M, OBS, A)
-        for _ in range(10):
-            estimator(as_td(*toy_batch(generator=g, effect=1.0)))
-        relevance = estimator.relevance()
-        assert attention_recovery(relevance[None], SUPPLY)["influence_auc"] == 1.0, relevance
-        assert relevance[0, 1] > relevance[1, 0], relevance
-        assert torch.equal(relevance.amax(0), torch.ones(M))  # each stream's strongest is 1
+    """Asymmetric: agent 0's action moves stream 1, agent 1's does not move stream 0; every
+    supply edge is significant and no other pair is, whether the effect's sign is fixed or
+    depends on the state (3 seeds each)."""
+    for sign_by_observation in (False, True):
+        for seed in range(3):
+            torch.manual_seed(seed)
+            g = torch.Generator().manual_seed(seed + 10)
+            estimator = ActionEffectRelevance(M, OBS, A)
+            for _ in range(10):
+                estimator(as_td(*toy_batch(generator=g, effect=1.0,
+                                           sign_by_observation=sign_by_observation)))
+            significance = estimator.significance()
+            assert (significance[SUPPLY] > 0.9).all(), significance
+            assert (significance[~SUPPLY] < 0.5).all(), significance
+            assert significance[0, 1] > 0.9 > 0.5 > significance[1, 0]
+            assert relevant_pairs(estimator.relevance(), 0.01, 0.2)[SUPPLY].all()
 
 
-def test_without_influence_nothing_is_learned_beyond_noise():
-    """No action pays anything: the fitted effects stay a small share of the advantage's
-    variance, and nothing separates the pairs the toy calls supply edges."""
+def test_without_influence_few_pairs_pass():
+    """No action pays anything: over 10 toy runs of 9 pairs, the Bonferroni level (5 %
+    family-wise) keeps the runs with a significant pair rare."""
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(3)
-    estimator = ActionEffectRelevance(M, OBS, A)
+    runs_with_a_false_pair = 0
     for _ in range(10):
-        estimator(as_td(*toy_batch(generator=g, effect=0.0)))
-    assert estimator.effect_mean.max() < 0.05, estimator.effect_mean  # of a unit variance
-    with_effect = ActionEffectRelevance(M, OBS, A)
-    torch.manual_seed(0)
-    for _ in range(10):
-        with_effect(as_td(*toy_batch(generator=g, effect=1.0)))
-    assert with_effect.effect_mean[SUPPLY].min() > 3 * estimator.effect_mean.max()
+        estimator = ActionEffectRelevance(M, OBS, A, fit_steps=4)
+        for _ in range(4):
+            estimator(as_td(*toy_batch(generator=g, effect=0.0)))
+        runs_with_a_false_pair += int((estimator.significance() > 0.5).any())
+    assert runs_with_a_false_pair <= 2
 
 
 def test_before_any_batch_every_pair_is_relevant_and_reading_does_not_fit():
@@ -102,7 +141,8 @@ def test_before_any_batch_every_pair_is_relevant_and_reading_does_not_fit():
     assert all(torch.equal(before[k], after[k]) for k in before)
     out = estimator(td).get(("agents", "relevance"))
     assert torch.equal(out, torch.ones(4, 5, M, M))  # the batch is gated before the fit
-    assert not torch.equal(estimator.relevance(), torch.ones(M, M))
+    assert estimator.count.sum() == 0 and estimator.batches == 1  # the first batch only fits
+    assert not torch.equal(estimator.head.weight, torch.zeros_like(estimator.head.weight))
 
 
 def test_a_near_deterministic_agent_keeps_its_rows():
@@ -111,25 +151,31 @@ def test_a_near_deterministic_agent_keeps_its_rows():
     estimator = ActionEffectRelevance(M, OBS, A, min_action_variance=0.05)
     for _ in range(3):
         estimator(as_td(*toy_batch(generator=g, effect=1.0)))
-    before = estimator.effect_mean.clone()
-    observation, action, probs, advantage = toy_batch(generator=g, effect=1.0)
+    before = estimator.statistic().clone()
+    observation, action, probs, advantage = toy_batch(generator=g, effect=0.0)
     probs = probs.clone()
     probs[..., 0, :] = torch.nn.functional.one_hot(action[..., 0], A).float()  # agent 0 decided
     estimator(as_td(observation, action, probs, advantage))
-    torch.testing.assert_close(estimator.effect_mean[0], before[0])
-    assert not torch.allclose(estimator.effect_mean[1:], before[1:])
-    assert torch.equal(estimator.count, torch.tensor([3.0, 4.0, 4.0]))
+    after = estimator.statistic()
+    torch.testing.assert_close(after[0], before[0])  # frozen: its evidence is kept
+    assert not torch.allclose(after[1:], before[1:])
+    assert estimator.count[0] < estimator.count[1] == estimator.count[2]
 
 
-def test_continuous_actions_read_the_effect_of_a_unit_of_action():
+def test_continuous_actions_find_the_supplier():
+    """a_i − E[a_i] for a D-dim action: agent i's first action dim pays the streams it
+    supplies."""
     torch.manual_seed(0)
-    estimator = randomised(ActionEffectRelevance(M, OBS, 2, continuous_actions=True))
-    observation = torch.randn(6, 4, M, OBS)
-    effect = estimator.effect(observation)
-    torch.testing.assert_close(estimator.effect_size(observation), effect.pow(2).sum(-1))
-    action, mean = torch.randn(6, 4, M, 2), torch.zeros(6, 4, M, 2)
-    estimator(as_td(observation, action, mean, torch.randn(6, 4, M, M, 1)))
-    assert estimator.count.eq(1).all()
+    g = torch.Generator().manual_seed(9)
+    estimator = ActionEffectRelevance(M, OBS, 2, continuous_actions=True)
+    for _ in range(10):
+        observation = torch.randn(32, 10, M, OBS, generator=g)
+        action = torch.randn(32, 10, M, 2, generator=g)
+        stream = (action[..., :1] * SUPPLY.float()).sum(-2) + torch.randn(32, 10, M, generator=g)
+        advantage = stream.unsqueeze(-2).expand(32, 10, M, M).unsqueeze(-1)
+        estimator(as_td(observation, action, torch.zeros_like(action), advantage))
+    significance = estimator.significance()
+    assert (significance[SUPPLY] > 0.9).all() and (significance[~SUPPLY] < 0.5).all()
 
 
 def test_the_fit_resumes_exactly_from_a_checkpoint():
@@ -146,16 +192,16 @@ def test_the_fit_resumes_exactly_from_a_checkpoint():
     estimator(batch.clone())
     torch.manual_seed(1)
     restored(batch.clone())
-    torch.testing.assert_close(restored.effect_mean, estimator.effect_mean)
+    torch.testing.assert_close(restored.statistic(), estimator.statistic())
     torch.testing.assert_close(restored.head.weight, estimator.head.weight)
 
 
 def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
     """Two ranks holding identical shares: statistics and gradients summed over them and
     divided by their number give the single process's fit (up to the unbiased variance's
-    2N − 1 against N − 1 samples)."""
+    2N − 1 against N − 1 samples), and evidence from twice the trajectories, z × √2."""
     g = torch.Generator().manual_seed(6)
-    batches = [as_td(*toy_batch(generator=g)) for _ in range(2)]
+    batches = [as_td(*toy_batch(generator=g)) for _ in range(3)]
     fits = []
     for ranks in (None, lambda tensor: 2 * tensor):
         torch.manual_seed(0)
@@ -164,8 +210,9 @@ def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
         for batch in batches:
             estimator(batch.clone())
         fits.append(estimator)
-    torch.testing.assert_close(fits[1].effect_mean, fits[0].effect_mean, rtol=1e-2, atol=1e-4)
-    torch.testing.assert_close(fits[1].head.weight, fits[0].head.weight, rtol=1e-2, atol=1e-3)
+    torch.testing.assert_close(fits[1].statistic(), 2**0.5 * fits[0].statistic(), rtol=3e-2,
+                               atol=1e-2)
+    torch.testing.assert_close(fits[1].head.weight, fits[0].head.weight, rtol=1e-2, atol=1e-2)
 
 
 @pytest.mark.parametrize(
@@ -178,6 +225,7 @@ def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
         ({"weight_decay": -1.0}, "weight_decay"),
         ({"smoothing": 1.0}, "smoothing"),
         ({"min_action_variance": -1.0}, "min_action_variance"),
+        ({"alpha": 0.0}, "alpha"),
     ],
 )
 def test_bad_options_are_named(kwargs, message):
@@ -209,12 +257,13 @@ def test_in_the_loss_only_its_own_parameters_learn_once_per_batch():
         loss.critic_network_params.values(True, True)
     )
     assert all(p.grad is None for p in networks)
-    assert estimator.count.eq(1).all()
+    assert estimator.batches == 1 and estimator.count.eq(0).all()  # fitted, not yet tested
     head = estimator.head.weight.detach().clone()
     ActorCriticUpdater(loss, critic_minibatch_episodes=1)(td)
-    assert estimator.count.eq(2).all()  # once for the batch, not per critic step
+    assert estimator.batches == 2  # once for the batch, not per critic step
+    assert torch.equal(estimator.count, torch.full((M,), 4.0))  # tested on 4 trajectories
     assert not torch.equal(estimator.head.weight, head)
     fitted = estimator.head.weight.detach().clone()
     relevance = loss.relevance(td)
     torch.testing.assert_close(relevance, estimator.relevance().expand(4, 6, M, M))
-    assert torch.equal(estimator.head.weight, fitted) and estimator.count.eq(2).all()
+    assert torch.equal(estimator.head.weight, fitted) and estimator.batches == 2

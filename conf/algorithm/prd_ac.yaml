@@ -15,11 +15,12 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
 relevance:               # the estimator of how much agent i's action matters to stream j
   estimator: attention  # attention: the critic's w_ij (paper) | action_test: a running z-test of
                         # Â_ij against agent i's centred action (ActionTestRelevance) |
-                        # action_effect: a pairwise network fitted to it (ActionEffectRelevance)
+                        # action_effect: a pairwise network's learned effect, tested on the next
+                        # batch (ActionEffectRelevance)
   state_conditioned: true   # action_test: the action crossed with agent i's observation
   smoothing: 0.95       # action_test, action_effect: per-batch decay of the estimate (~20 batches)
   min_action_variance: 0.05  # action_test, action_effect: an agent's rows are frozen below it
-  alpha: 0.05           # action_test: family-wise level of the significance over the M² pairs
+  alpha: 0.05           # action_test, action_effect: family-wise level of the significance (M² pairs)
   effect:               # action_effect: the effect network and its fit
     hidden: 64
     fit_steps: 16       # Adam steps per batch

@@ -1,5 +1,5 @@
-# PRD-AC whose relevant sets come from a regression on actions (ActionEffectRelevance): a
-# pairwise network fitted to the pairwise advantage Â_ij against agent i's centred action
+# PRD-AC whose relevant sets come from a learned action effect (ActionEffectRelevance): a pairwise
+# network fitted to Â_ij against agent i's centred action, its predictions tested on the next batch
 defaults:
   - prd_ac
   - _self_

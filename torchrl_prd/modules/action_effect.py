@@ -1,9 +1,10 @@
-"""A relevance estimator that learns each action's effect on each reward stream.
+"""A relevance estimator that learns how each action moves each reward stream, and tests it.
 
 :class:`ActionEffectRelevance` fits a small pairwise network to the pairwise advantage against
-the agents' centred actions: a regression where :class:`~torchrl_prd.ActionTestRelevance` runs
-a test per pair. The network is shared by the pairs, so what it learns of one pair (on
-collision tasks, that agents near each other interact) informs the others.
+the agents' centred actions, and tests each pair's learned effect on the next batch, which the
+network has not seen. Where :class:`~torchrl_prd.ActionTestRelevance` tests fixed features of
+agent i's action and observation, this test's direction is learned per pair, from both
+agents' observations, by a network shared by the pairs.
 """
 from __future__ import annotations
 
@@ -21,40 +22,49 @@ __all__ = ["ActionEffectRelevance"]
 
 
 class ActionEffectRelevance(RunningRelevance):
-    r"""Relevance from a learned model of how agent i's action moves stream j's advantage.
+    r"""Relevance from a learned model of how agent i's action moves stream j's advantage,
+    tested on data it was not fitted to.
 
     Decentralised agents draw their actions independently given the state, so agent i's
     centred action ``c_i = onehot(a_i) − π_i(s)`` (``a_i − E_π[a_i]`` for a continuous policy)
     has mean zero given the state and the other agents' actions, and ``V_ij`` does not see
-    ``a_i``. A least-squares fit of the pairwise advantage on it,
+    ``a_i``. A network fitted by least squares,
 
     .. math::
 
-        \frac{\hat A_{ij}}{\sigma_j} \approx c_i^\top F_\theta(o_i, o_j)_{ij}, \qquad
+        \frac{\hat A_{ij}}{\sigma_j} \approx c_i^\top F_{ij}(s), \qquad
         F_{ij} = W \operatorname{relu}(\phi(o_i) + e_i + \psi(o_j) + e'_j) + b \in \mathbb{R}^A
 
-    (σ_j a running std of stream j's advantage, ``e``, ``e'`` learned agent embeddings) is a
-    randomised experiment: in expectation only the part of ``Â_ij`` that ``a_i`` causes can be
-    fitted, whatever the critic gets wrong about the state is noise to it. ``F_ij``'s spread
-    over the actions is the effect's size in a state, the variance over uniformly drawn
-    actions ``I_ij(s) = mean_b (F_ijb − mean_c F_ijc)²`` (``‖F_ij‖²``, the effect of a unit of
-    action, for a continuous policy). Its mean over each batch's states is kept as a running
-    mean over batches (decay ``smoothing``), and the relevance is ``r_ij = Ī_ij / max_k Ī_kj``:
-    1 for stream j's strongest influencer, which PRD's relative rule ρ reads. (Read per state
-    instead, the fitted noise of single states blurs the ranking: on the supplier toy of the
-    tests, AUC 0.83–0.94 per state against 1.00 averaged.)
+    (σ_j a running std of stream j's advantage, ``e``, ``e'`` learned agent embeddings), learns
+    in expectation only the part of ``Â_ij`` that ``a_i`` causes: whatever the critic gets
+    wrong about the state is noise to it. Fitted, every pair also fits some noise, so the
+    effect's size does not say which pairs are real. Its *prediction* does, on a batch the
+    network has not seen: per trajectory,
 
-    A batch is gated by the estimate of the batches before it, then fitted with ``fit_steps``
-    Adam steps on random minibatches of its frames (inside :meth:`frozen`, only read). Before
-    any fit every pair is relevant (all ones).
+    .. math::
 
-    Late in training a near-deterministic policy has ``c_i ≈ 0``, so its pairs stop getting
-    gradient and the network keeps the effects it learned while agent i explored (a freeze,
-    up to what the other pairs' data move in the shared parameters); its rows of the running
-    mean are frozen too, while its action variance ``E Σ_a c_ia²`` is below
-    ``min_action_variance``. Reading the variance over uniform actions rather than over π_i
-    keeps such an agent's pairs at their size, so a converged agent is not dropped from every
-    stream.
+        u_{ij} = \sum_t \frac{c_{i,t}^\top F_{ij}(s_t)}{\rho_{ij}}\, \hat A_{ij,t}
+
+    (ρ_ij the batch's RMS of the prediction, so that each batch counts alike) has mean zero
+    wherever ``a_i`` does not move stream j, whatever the network learned (``F`` depends on
+    the state only, ``c_i`` has mean zero given it), and a positive mean where the learned
+    direction is right, whatever its scale: a small but real effect (a supplier's on its
+    assembler, beside the assembler's own) counts as much as a large one. The running sums
+    (decay ``smoothing``, as :class:`~torchrl_prd.ActionTestRelevance`'s) give a one-sided
+    ``z_ij = √n_eff · mean / std``, the soft significance ``s_ij = σ(z_ij − z*)`` with
+    ``z* = Φ^{-1}(1 − α / M²)`` (Bonferroni over the M² pairs), and the relevance
+    ``r_ij = s_ij + 1 − max_k s_kj``: a stream with an established influencer keeps the
+    agents near significance, a stream with none keeps every agent until one emerges.
+
+    Each batch is first gated by the evidence so far, then tested with the network as the
+    earlier batches left it, then fitted with ``fit_steps`` Adam steps on random minibatches
+    of its frames (inside :meth:`frozen`, only read). Before any batch every pair is relevant
+    (all ones); the first batch only fits.
+
+    Late in training a near-deterministic policy has ``c_i ≈ 0``: its pairs stop getting
+    gradient, so the network keeps the effects it learned while agent i explored, and its rows
+    of the evidence are frozen (their sums kept) while its action variance ``E Σ_a c_ia²`` is
+    below ``min_action_variance``, so a converged agent keeps the pairs it was found to move.
 
     The observations and the streams' advantages are standardised with running statistics
     (decay ``smoothing`` per batch). In data-parallel training
@@ -65,9 +75,9 @@ class ActionEffectRelevance(RunningRelevance):
     The optimiser's state travels in :meth:`state_dict` (``_extra_state``), so a resumed run
     fits as the uninterrupted one.
 
-    Cost per batch: ``fit_steps`` forward and backward passes on ``[minibatch_frames, M, M,
-    hidden]`` and one forward pass on the batch, in chunks of ``minibatch_frames`` frames;
-    memory O(minibatch_frames · M² · hidden).
+    Cost per batch: one forward pass on the batch (the test, in chunks of
+    ``minibatch_frames`` frames) and ``fit_steps`` forward and backward passes on
+    ``[minibatch_frames, M, M, hidden]``; memory O(minibatch_frames · M² · hidden).
 
     Args:
         n_agents (int): M.
@@ -83,8 +93,9 @@ class ActionEffectRelevance(RunningRelevance):
             to 256.
         lr (float): Adam's step size. Defaults to 3e-3.
         weight_decay (float): AdamW's decay. Defaults to 1e-4.
-        smoothing (float): the running means' decay per batch, in ``[0, 1)``. Defaults to 0.95.
+        smoothing (float): the running sums' decay per batch, in ``[0, 1)``. Defaults to 0.95.
         min_action_variance (float): the freeze floor, ``≥ 0``. Defaults to 0.05.
+        alpha (float): the family-wise level of ``z*``, in ``(0, 1)``. Defaults to 0.05.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``,
@@ -110,6 +121,7 @@ class ActionEffectRelevance(RunningRelevance):
         weight_decay: float = 1e-4,
         smoothing: float = 0.95,
         min_action_variance: float = 0.05,
+        alpha: float = 0.05,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
@@ -131,11 +143,15 @@ class ActionEffectRelevance(RunningRelevance):
             raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
         if not min_action_variance >= 0:
             raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
+        if not 0 < alpha < 1:
+            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
         self.observation_dim, self.n_actions = int(observation_dim), int(n_actions)
         self.continuous_actions = bool(continuous_actions)
         self.fit_steps, self.minibatch_frames = int(fit_steps), int(minibatch_frames)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
+        level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
+        self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²)
         self.in_keys = [
             observation_key or (group, "observation"),
             action_key or (group, "action"),
@@ -163,9 +179,12 @@ class ActionEffectRelevance(RunningRelevance):
         self.register_buffer("observation_mean", torch.zeros(observation_dim))
         self.register_buffer("observation_var", torch.ones(observation_dim))
         self.register_buffer("advantage_var", torch.ones(n_agents))
-        # the running mean of the batches' mean effect size Ī_ij, and its weight per agent i
-        self.register_buffer("effect_mean", torch.zeros(n_agents, n_agents))
+        # the evidence: per agent i the running (decayed) trajectory count and the sum of its
+        # squared weights, and the running sums of u_ij and u_ij²
         self.register_buffer("count", torch.zeros(n_agents))
+        self.register_buffer("count_sq", torch.zeros(n_agents))
+        self.register_buffer("sum", torch.zeros(n_agents, n_agents))
+        self.register_buffer("sum_sq", torch.zeros(n_agents, n_agents))
 
     def get_extra_state(self):
         return {"optimizer": self.optimizer.state_dict()}
@@ -191,28 +210,37 @@ class ActionEffectRelevance(RunningRelevance):
         pair = torch.relu(source.unsqueeze(-2) + target.unsqueeze(-3))  # [*B, M, M, H]
         return self.head(pair)
 
-    def effect_size(self, observation: torch.Tensor) -> torch.Tensor:
-        """``I_ij`` ``[*B, M, M]``: the effect's variance over uniformly drawn actions
-        (``‖F_ij‖²`` for a continuous policy)."""
-        effect = self.effect(observation)
-        if self.continuous_actions:
-            return effect.pow(2).sum(-1)
-        return effect.var(-1, unbiased=False)
+    def statistic(self) -> torch.Tensor:
+        """The one-sided ``z_ij`` ``[M, M]`` of the evidence so far: ``nan`` before any test,
+        ``−inf`` for an agent with fewer than 2 effective trajectories of evidence."""
+        if not self.count.any():
+            return torch.full((self.n_agents, self.n_agents), float("nan"))
+        count = self.count.clamp_min(1e-12).view(-1, 1)
+        effective = (self.count**2 / self.count_sq.clamp_min(1e-12)).view(-1, 1)
+        mean = self.sum / count
+        # the weighted variance, unbiased for n_eff samples
+        var = (self.sum_sq / count - mean**2) * effective / (effective - 1).clamp_min(1e-12)
+        z = effective.sqrt() * mean / var.clamp_min(1e-30).sqrt()
+        return torch.where((effective >= 2) & (var > 0), z, float("-inf"))
+
+    def significance(self) -> torch.Tensor:
+        """The soft significance ``s_ij = σ(z_ij − z*)`` ``[M, M]`` of the evidence so far."""
+        return torch.sigmoid(self.statistic() - self.critical_z)
 
     def relevance(self) -> torch.Tensor:
-        """``Ī_ij / max_k Ī_kj`` ``[M, M]``; all ones before any fit (and in a stream whose
-        effects are all zero)."""
-        strongest = self.effect_mean.amax(-2, keepdim=True)
-        ratio = self.effect_mean / strongest.clamp_min(1e-12)
-        return torch.where(strongest > 1e-12, ratio, torch.ones_like(ratio))
+        """``s_ij + 1 − max_k s_kj`` ``[M, M]``; all ones before any test."""
+        if not self.count.any():
+            return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
+        significance = self.significance()
+        return significance + 1 - significance.amax(-2, keepdim=True)
 
     @torch.no_grad()
-    def mean_effect_size(self, observation: torch.Tensor) -> torch.Tensor:
-        """``I_ij`` averaged over the frames of ``observation`` ``[*B, M, obs]``, ``[M, M]``,
-        in chunks of ``minibatch_frames``."""
-        frames = observation.reshape(-1, *observation.shape[-2:])
-        total = sum(self.effect_size(chunk).sum(0) for chunk in frames.split(self.minibatch_frames))
-        return self._total(total) / self._total(frames.new_tensor(float(len(frames))))
+    def prediction(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
+        """``c_i · F_ij(s)`` ``[N, M, M]`` from frames ``[N, M, obs]`` and ``[N, M, A]``, in
+        chunks of ``minibatch_frames``."""
+        size = self.minibatch_frames
+        chunks = zip(observation.split(size), centred.split(size))
+        return torch.cat([torch.einsum("nia,nija->nij", c, self.effect(o)) for o, c in chunks])
 
     # -- the fit -------------------------------------------------------------------------------
 
@@ -234,10 +262,15 @@ class ActionEffectRelevance(RunningRelevance):
         onehot = onehot_actions(
             action, probs.shape[-1], batch_shape=probs.shape[:-1], key=self.in_keys[1]
         )
+        # a batch [trajectories, T] gives one sample per trajectory, a flat batch one per frame
+        samples = batch_shape[0] if len(batch_shape) >= 2 else batch_shape.numel()
         with torch.no_grad(), torch.autocast(probs.device.type, enabled=False):
             observation = observation.reshape(-1, n_agents, observation.shape[-1]).float()
             centred = (onehot - probs).reshape(-1, n_agents, probs.shape[-1]).float()
             advantage = advantage.reshape(-1, n_agents, n_agents).float()
+            if self.batches > 0:  # a fitted network: test it on this batch, which it has not seen
+                active = self._mean(centred.pow(2).sum(-1)) >= self.min_action_variance  # [M]
+                self._test(observation, centred, advantage, samples, active)
             self._update_statistics(observation, advantage)
             scaled = advantage / self.advantage_var.clamp_min(1e-12).sqrt()  # per stream j
         with torch.enable_grad(), torch.autocast(probs.device.type, enabled=False):
@@ -253,13 +286,21 @@ class ActionEffectRelevance(RunningRelevance):
                         if parameter.grad is not None:
                             parameter.grad.copy_(self._total(parameter.grad) / ranks)
                 self.optimizer.step()
-            size = self.mean_effect_size(observation)
-        # a near-deterministic agent's rows keep their estimate (its c_i carries no evidence)
-        active = self._mean(centred.pow(2).sum(-1)) >= self.min_action_variance  # [M]
-        weight = torch.where(self.count > 0, 1 - self.smoothing, 1.0)  # the first batch: all
-        weight = torch.where(active, weight, 0.0).view(-1, 1)
-        self.effect_mean.lerp_(size, weight)
-        self.count.add_(active.float())
+
+    def _test(self, observation, centred, advantage, samples, active) -> None:
+        """Fold the batch's ``u_ij`` (the predictions of the network as fitted so far, summed
+        per sample) into the evidence; a near-deterministic agent's rows keep theirs."""
+        prediction = self.prediction(observation, centred)  # [N, M, M]
+        scale = self._mean(prediction.pow(2)).sqrt().clamp_min(1e-12)  # ρ_ij
+        u = (prediction / scale * advantage).view(samples, -1, *advantage.shape[1:]).sum(1)
+        total = self._total(u.new_tensor(float(samples)))
+        keep, beta = ~active.view(-1, 1), self.smoothing
+        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + self._total(u.sum(0))))
+        self.sum_sq.copy_(
+            torch.where(keep, self.sum_sq, beta * self.sum_sq + self._total(u.pow(2).sum(0)))
+        )
+        self.count.copy_(torch.where(active, beta * self.count + total, self.count))
+        self.count_sq.copy_(torch.where(active, beta**2 * self.count_sq + total, self.count_sq))
 
     def fit_loss(
         self, observation: torch.Tensor, centred: torch.Tensor, scaled_advantage: torch.Tensor

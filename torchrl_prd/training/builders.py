@@ -94,6 +94,7 @@ def make_relevance_estimator(relevance: DictConfig, env: EnvBase):
         return ActionEffectRelevance(
             n_agents, obs_dim, n_actions, continuous_actions=continuous,
             smoothing=relevance.smoothing, min_action_variance=relevance.min_action_variance,
+            alpha=relevance.alpha,
             hidden=effect.hidden, fit_steps=effect.fit_steps,
             minibatch_frames=effect.minibatch_frames, lr=effect.fit_lr,
             weight_decay=effect.weight_decay,

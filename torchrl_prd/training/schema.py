@@ -103,7 +103,7 @@ class RelevanceConfig:
     state_conditioned: bool = MISSING  # action_test: c_i ⊗ [1, o_i] (true) or c_i alone
     smoothing: float = MISSING  # action_test, action_effect: the per-batch decay β
     min_action_variance: float = MISSING  # action_test, action_effect: rows below it frozen
-    alpha: float = MISSING  # action_test: the family-wise level over the M² pairs
+    alpha: float = MISSING  # action_test, action_effect: the family-wise level over M² pairs
     effect: ActionEffectConfig = field(default_factory=ActionEffectConfig)  # action_effect
 
 
