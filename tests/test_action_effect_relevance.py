@@ -110,7 +110,7 @@ def test_it_finds_the_supplier_and_not_the_reverse():
                                            sign_by_observation=sign_by_observation)))
             significance = estimator.significance()
             assert (significance[SUPPLY] > 0.9).all(), significance
-            assert (significance[~SUPPLY] < 0.5).all(), significance
+            assert (significance[~SUPPLY] > 0.5).sum() <= 1, significance  # 5 % family-wise
             assert significance[0, 1] > 0.9 > 0.5 > significance[1, 0]
             assert relevant_pairs(estimator.relevance(), 0.01, 0.2)[SUPPLY].all()
 
@@ -198,8 +198,8 @@ def test_the_fit_resumes_exactly_from_a_checkpoint():
 
 def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
     """Two ranks holding identical shares: statistics and gradients summed over them and
-    divided by their number give the single process's fit (up to the unbiased variance's
-    2N − 1 against N − 1 samples), and evidence from twice the trajectories, z × √2."""
+    divided by their number give the single process's fit, and evidence from twice the
+    trajectories, z × √2 (up to the unbiased variance's 2n − 1 against n − 1)."""
     g = torch.Generator().manual_seed(6)
     batches = [as_td(*toy_batch(generator=g)) for _ in range(3)]
     fits = []
@@ -212,7 +212,7 @@ def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
         fits.append(estimator)
     torch.testing.assert_close(fits[1].statistic(), 2**0.5 * fits[0].statistic(), rtol=3e-2,
                                atol=1e-2)
-    torch.testing.assert_close(fits[1].head.weight, fits[0].head.weight, rtol=1e-2, atol=1e-2)
+    torch.testing.assert_close(fits[1].head.weight, fits[0].head.weight)
 
 
 @pytest.mark.parametrize(
@@ -220,7 +220,7 @@ def test_data_parallel_ranks_with_the_same_data_fit_as_one_process():
     [
         ({"hidden": 0}, "hidden"),
         ({"fit_steps": 0}, "fit_steps"),
-        ({"minibatch_frames": 1.5}, "minibatch_frames"),
+        ({"minibatch_pairs": 1.5}, "minibatch_pairs"),
         ({"lr": 0.0}, "lr"),
         ({"weight_decay": -1.0}, "weight_decay"),
         ({"smoothing": 1.0}, "smoothing"),

@@ -24,6 +24,6 @@ relevance:               # the estimator of how much agent i's action matters to
   effect:               # action_effect: the effect network and its fit
     hidden: 64
     fit_steps: 16       # Adam steps per batch
-    minibatch_frames: 256
+    minibatch_pairs: 16384  # (frame, pair) samples per step: 256 frames at M = 8
     fit_lr: 0.003
     weight_decay: 0.0001

@@ -76,8 +76,9 @@ class ActionEffectRelevance(RunningRelevance):
     fits as the uninterrupted one.
 
     Cost per batch: one forward pass on the batch (the test, in chunks of
-    ``minibatch_frames`` frames) and ``fit_steps`` forward and backward passes on
-    ``[minibatch_frames, M, M, hidden]``; memory O(minibatch_frames · M² · hidden).
+    ``minibatch_pairs / M²`` frames) and ``fit_steps`` forward and backward passes on as
+    many frames, ``[minibatch_pairs / M², M, M, hidden]``; memory O(minibatch_pairs · hidden),
+    whatever M.
 
     Args:
         n_agents (int): M.
@@ -89,8 +90,9 @@ class ActionEffectRelevance(RunningRelevance):
         continuous_actions (bool): the policy is continuous. Defaults to False.
         hidden (int): the pairwise network's width. Defaults to 64.
         fit_steps (int): Adam steps per batch, ``≥ 1``. Defaults to 16.
-        minibatch_frames (int): frames per step (and per chunk of a read), ``≥ 1``. Defaults
-            to 256.
+        minibatch_pairs (int): the (frame, pair) samples of a step (and of a chunk of the
+            test), ``≥ 1``: ``minibatch_pairs // M²`` frames (at least one). Defaults to
+            16 384 (256 frames at M = 8, 18 at M = 30).
         lr (float): Adam's step size. Defaults to 3e-3.
         weight_decay (float): AdamW's decay. Defaults to 1e-4.
         smoothing (float): the running sums' decay per batch, in ``[0, 1)``. Defaults to 0.95.
@@ -116,7 +118,7 @@ class ActionEffectRelevance(RunningRelevance):
         continuous_actions: bool = False,
         hidden: int = 64,
         fit_steps: int = 16,
-        minibatch_frames: int = 256,
+        minibatch_pairs: int = 16384,
         lr: float = 3e-3,
         weight_decay: float = 1e-4,
         smoothing: float = 0.95,
@@ -132,7 +134,7 @@ class ActionEffectRelevance(RunningRelevance):
         super().__init__(n_agents)
         for name, value in [("observation_dim", observation_dim), ("n_actions", n_actions),
                             ("hidden", hidden), ("fit_steps", fit_steps),
-                            ("minibatch_frames", minibatch_frames)]:
+                            ("minibatch_pairs", minibatch_pairs)]:
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
         if not lr > 0:
@@ -147,7 +149,8 @@ class ActionEffectRelevance(RunningRelevance):
             raise ValueError(f"alpha must be in (0, 1), got {alpha}")
         self.observation_dim, self.n_actions = int(observation_dim), int(n_actions)
         self.continuous_actions = bool(continuous_actions)
-        self.fit_steps, self.minibatch_frames = int(fit_steps), int(minibatch_frames)
+        self.fit_steps = int(fit_steps)
+        self.minibatch_frames = max(1, int(minibatch_pairs) // n_agents**2)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
         level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
@@ -237,7 +240,7 @@ class ActionEffectRelevance(RunningRelevance):
     @torch.no_grad()
     def prediction(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
         """``c_i · F_ij(s)`` ``[N, M, M]`` from frames ``[N, M, obs]`` and ``[N, M, A]``, in
-        chunks of ``minibatch_frames``."""
+        chunks of :attr:`minibatch_frames`."""
         size = self.minibatch_frames
         chunks = zip(observation.split(size), centred.split(size))
         return torch.cat([torch.einsum("nia,nija->nij", c, self.effect(o)) for o, c in chunks])
@@ -313,7 +316,8 @@ class ActionEffectRelevance(RunningRelevance):
     def _update_statistics(self, observation: torch.Tensor, advantage: torch.Tensor) -> None:
         frames = observation.flatten(0, 1)  # [N·M, obs]
         mean = self._mean(frames)
-        var = self._std(frames, mean).pow(2)
+        # the population variance: ranks holding the same frames standardise exactly alike
+        var = (self._mean(frames.pow(2)) - mean.pow(2)).clamp_min(0)
         stream = advantage.reshape(-1, self.n_agents)  # [N·M(i), M(j)]
         stream_var = self._total(stream.pow(2).sum(0)) / self._total(
             stream.new_tensor(float(len(stream)))

@@ -96,7 +96,7 @@ def make_relevance_estimator(relevance: DictConfig, env: EnvBase):
             smoothing=relevance.smoothing, min_action_variance=relevance.min_action_variance,
             alpha=relevance.alpha,
             hidden=effect.hidden, fit_steps=effect.fit_steps,
-            minibatch_frames=effect.minibatch_frames, lr=effect.fit_lr,
+            minibatch_pairs=effect.minibatch_pairs, lr=effect.fit_lr,
             weight_decay=effect.weight_decay,
         )
     options = {k: v for k, v in relevance.items() if k not in ("estimator", "effect")}

@@ -49,7 +49,7 @@ AT_LEAST = {
     "algorithm.minibatches": 1, "algorithm.relevance_threshold.episodes": 0,
     "optim.critic_minibatch_episodes": 0, "eval.interval": 0, "eval.episodes": 0,
     "checkpoint.interval": 0, "algorithm.relevance.effect.hidden": 1,
-    "algorithm.relevance.effect.fit_steps": 1, "algorithm.relevance.effect.minibatch_frames": 1,
+    "algorithm.relevance.effect.fit_steps": 1, "algorithm.relevance.effect.minibatch_pairs": 1,
 }
 _UNIT: tuple[str, Callable[[float], bool]] = ("lie in [0, 1]", lambda v: 0 <= v <= 1)
 _POSITIVE: tuple[str, Callable[[float], bool]] = ("be > 0", lambda v: v > 0)

@@ -92,7 +92,7 @@ class ThresholdScheduleConfig:
 class ActionEffectConfig:
     hidden: int = MISSING  # the width of the pairwise effect network
     fit_steps: int = MISSING  # its Adam steps per batch
-    minibatch_frames: int = MISSING  # frames per step
+    minibatch_pairs: int = MISSING  # (frame, pair) samples per step
     fit_lr: float = MISSING  # Adam's step size
     weight_decay: float = MISSING  # AdamW's decay
 
