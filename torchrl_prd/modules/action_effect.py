@@ -16,12 +16,12 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_prd.modules.action_spaces import onehot_actions
-from torchrl_prd.modules.relevance import RunningRelevance
+from torchrl_prd.modules.relevance import RunningTest
 
 __all__ = ["ActionEffectRelevance"]
 
 
-class ActionEffectRelevance(RunningRelevance):
+class ActionEffectRelevance(RunningTest):
     r"""Relevance from a learned model of how agent i's action moves stream j's advantage,
     tested on data it was not fitted to.
 
@@ -131,7 +131,8 @@ class ActionEffectRelevance(RunningRelevance):
         advantage_key: NestedKey | None = None,
         relevance_key: NestedKey | None = None,
     ):
-        super().__init__(n_agents)
+        super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
+                         alpha=alpha)
         for name, value in [("observation_dim", observation_dim), ("n_actions", n_actions),
                             ("hidden", hidden), ("fit_steps", fit_steps),
                             ("minibatch_pairs", minibatch_pairs)]:
@@ -141,27 +142,11 @@ class ActionEffectRelevance(RunningRelevance):
             raise ValueError(f"lr must be > 0, got {lr}")
         if not weight_decay >= 0:
             raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
-        if not 0 <= smoothing < 1:
-            raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
-        if not min_action_variance >= 0:
-            raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
-        if not 0 < alpha < 1:
-            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
         self.observation_dim, self.n_actions = int(observation_dim), int(n_actions)
         self.continuous_actions = bool(continuous_actions)
         self.fit_steps = int(fit_steps)
         self.minibatch_frames = max(1, int(minibatch_pairs) // n_agents**2)
-        self.smoothing = float(smoothing)
-        self.min_action_variance = float(min_action_variance)
-        level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
-        self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²)
-        self.in_keys = [
-            observation_key or (group, "observation"),
-            action_key or (group, "action"),
-            probs_key or (group, "probs"),
-            advantage_key or (group, "pairwise_advantage"),
-        ]
-        self.out_keys = [relevance_key or (group, "relevance")]
+        self._set_keys(group, observation_key, action_key, probs_key, advantage_key, relevance_key)
 
         def features():
             return nn.Sequential(
@@ -182,12 +167,6 @@ class ActionEffectRelevance(RunningRelevance):
         self.register_buffer("observation_mean", torch.zeros(observation_dim))
         self.register_buffer("observation_var", torch.ones(observation_dim))
         self.register_buffer("advantage_var", torch.ones(n_agents))
-        # the evidence: per agent i the running (decayed) trajectory count and the sum of its
-        # squared weights, and the running sums of u_ij and u_ij²
-        self.register_buffer("count", torch.zeros(n_agents))
-        self.register_buffer("count_sq", torch.zeros(n_agents))
-        self.register_buffer("sum", torch.zeros(n_agents, n_agents))
-        self.register_buffer("sum_sq", torch.zeros(n_agents, n_agents))
 
     def get_extra_state(self):
         return {"optimizer": self.optimizer.state_dict()}
@@ -214,28 +193,14 @@ class ActionEffectRelevance(RunningRelevance):
         return self.head(pair)
 
     def statistic(self) -> torch.Tensor:
-        """The one-sided ``z_ij`` ``[M, M]`` of the evidence so far: ``nan`` before any test,
-        ``−inf`` for an agent with fewer than 2 effective trajectories of evidence."""
+        """The one-sided ``z_ij = √n_eff · mean / std`` ``[M, M]`` of the evidence so far:
+        ``nan`` before any test, ``−inf`` for an agent with fewer than 2 effective
+        trajectories of it."""
         if not self.count.any():
             return torch.full((self.n_agents, self.n_agents), float("nan"))
-        count = self.count.clamp_min(1e-12).view(-1, 1)
-        effective = (self.count**2 / self.count_sq.clamp_min(1e-12)).view(-1, 1)
-        mean = self.sum / count
-        # the weighted variance, unbiased for n_eff samples
-        var = (self.sum_sq / count - mean**2) * effective / (effective - 1).clamp_min(1e-12)
-        z = effective.sqrt() * mean / var.clamp_min(1e-30).sqrt()
-        return torch.where((effective >= 2) & (var > 0), z, float("-inf"))
-
-    def significance(self) -> torch.Tensor:
-        """The soft significance ``s_ij = σ(z_ij − z*)`` ``[M, M]`` of the evidence so far."""
-        return torch.sigmoid(self.statistic() - self.critical_z)
-
-    def relevance(self) -> torch.Tensor:
-        """``s_ij + 1 − max_k s_kj`` ``[M, M]``; all ones before any test."""
-        if not self.count.any():
-            return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
-        significance = self.significance()
-        return significance + 1 - significance.amax(-2, keepdim=True)
+        mean, var, effective = self._moments()
+        z = effective.sqrt().view(-1, 1) * mean / var.clamp_min(1e-30).sqrt()
+        return torch.where((effective.view(-1, 1) >= 2) & (var > 0), z, float("-inf"))
 
     @torch.no_grad()
     def prediction(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
@@ -272,8 +237,7 @@ class ActionEffectRelevance(RunningRelevance):
             centred = (onehot - probs).reshape(-1, n_agents, probs.shape[-1]).float()
             advantage = advantage.reshape(-1, n_agents, n_agents).float()
             if self.batches > 0:  # a fitted network: test it on this batch, which it has not seen
-                active = self._mean(centred.pow(2).sum(-1)) >= self.min_action_variance  # [M]
-                self._test(observation, centred, advantage, samples, active)
+                self._test(observation, centred, advantage, samples)
             self._update_statistics(observation, advantage)
             scaled = advantage / self.advantage_var.clamp_min(1e-12).sqrt()  # per stream j
         with torch.enable_grad(), torch.autocast(probs.device.type, enabled=False):
@@ -290,20 +254,13 @@ class ActionEffectRelevance(RunningRelevance):
                             parameter.grad.copy_(self._total(parameter.grad) / ranks)
                 self.optimizer.step()
 
-    def _test(self, observation, centred, advantage, samples, active) -> None:
+    def _test(self, observation, centred, advantage, samples) -> None:
         """Fold the batch's ``u_ij`` (the predictions of the network as fitted so far, summed
-        per sample) into the evidence; a near-deterministic agent's rows keep theirs."""
+        per sample) into the evidence."""
         prediction = self.prediction(observation, centred)  # [N, M, M]
         scale = self._mean(prediction.pow(2)).sqrt().clamp_min(1e-12)  # ρ_ij
         u = (prediction / scale * advantage).view(samples, -1, *advantage.shape[1:]).sum(1)
-        total = self._total(u.new_tensor(float(samples)))
-        keep, beta = ~active.view(-1, 1), self.smoothing
-        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + self._total(u.sum(0))))
-        self.sum_sq.copy_(
-            torch.where(keep, self.sum_sq, beta * self.sum_sq + self._total(u.pow(2).sum(0)))
-        )
-        self.count.copy_(torch.where(active, beta * self.count + total, self.count))
-        self.count_sq.copy_(torch.where(active, beta**2 * self.count_sq + total, self.count_sq))
+        self._fold(u, self._active(centred))
 
     def fit_loss(
         self, observation: torch.Tensor, centred: torch.Tensor, scaled_advantage: torch.Tensor

@@ -22,7 +22,8 @@ An estimator that learns across batches subclasses :class:`RunningRelevance` (li
 ``VecNorm``, a running estimate in buffers): its forward gates a batch with the estimate of the
 batches before it and folds the batch in, and inside :meth:`RunningRelevance.frozen` it only
 reads it, which is how :meth:`PRDLoss.relevance <torchrl_prd.PRDLoss.relevance>` reports it
-without updating.
+without updating. The two action tests share :class:`RunningTest`: their evidence as running
+sums, its significance against a Bonferroni level, and the relevance read off it.
 """
 from __future__ import annotations
 
@@ -35,7 +36,10 @@ from tensordict.utils import NestedKey
 
 from torchrl_prd.modules.action_spaces import onehot_actions
 
-__all__ = ["ActionTestRelevance", "AttentionRelevance", "RELEVANCE_ESTIMATORS", "RunningRelevance"]
+__all__ = [
+    "ActionTestRelevance", "AttentionRelevance", "RELEVANCE_ESTIMATORS", "RunningRelevance",
+    "RunningTest",
+]
 
 #: the estimators by name (the training config's ``algorithm.relevance.estimator``)
 RELEVANCE_ESTIMATORS = ("attention", "action_test", "action_effect")
@@ -145,7 +149,130 @@ class RunningRelevance(TensorDictModuleBase):
         return (self._total((values - mean).pow(2).sum(0)) / (n - 1).clamp_min(1)).sqrt()
 
 
-class ActionTestRelevance(RunningRelevance):
+class RunningTest(RunningRelevance):
+    """A running estimator whose estimate is a test per pair of whether a_i moves stream j.
+
+    It owns what :class:`ActionTestRelevance` and
+    :class:`~torchrl_prd.modules.action_effect.ActionEffectRelevance` share: the evidence, per
+    sample (a trajectory, or a frame) a statistic ``u_ij`` (``[M, M, ...]``) of mean zero
+    without influence, kept as decayed running sums (β = ``smoothing``; a near-deterministic
+    agent's rows frozen, their sums kept, while its action variance is below
+    ``min_action_variance``); a subclass's :meth:`statistic` ``z_ij`` from them; the soft
+    significance ``s_ij = σ(z_ij − z*)``, ``z* = Φ^{-1}(1 − α / M²)`` (Bonferroni over the M²
+    pairs); and the relevance ``s_ij + 1 − max_k s_kj``, all ones before any evidence, so a
+    stream with an established influencer keeps the agents near significance and a stream
+    with none keeps every agent until one emerges.
+
+    Args:
+        n_agents (int): M.
+        smoothing (float): β in ``[0, 1)``.
+        min_action_variance (float): the freeze floor, ``≥ 0``.
+        alpha (float): the family-wise level of ``z*``, in ``(0, 1)``.
+        evidence_shape (tuple): the trailing shape of ``u_ij`` past ``[M, M]``; ``None``: known
+            at the first batch (the buffers are then sized by it, and by a checkpoint).
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        *,
+        smoothing: float,
+        min_action_variance: float,
+        alpha: float,
+        evidence_shape: tuple[int, ...] | None = (),
+    ):
+        super().__init__(n_agents)
+        if not 0 <= smoothing < 1:
+            raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
+        if not min_action_variance >= 0:
+            raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
+        if not 0 < alpha < 1:
+            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+        self.smoothing = float(smoothing)
+        self.min_action_variance = float(min_action_variance)
+        level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
+        self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²), no 1 − tiny
+        # per agent i: the running (decayed) sample count and the sum of its squared weights
+        # [M], and the sums of u_ij, u_ij² [M, M, ...]
+        self.register_buffer("count", torch.zeros(self.n_agents))
+        self.register_buffer("count_sq", torch.zeros(self.n_agents))
+        shape = (0,) if evidence_shape is None else (n_agents, n_agents, *evidence_shape)
+        self.register_buffer("sum", torch.zeros(shape))
+        self.register_buffer("sum_sq", torch.zeros(shape))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("sum", "sum_sq"):  # sized by the first batch: take the saved size
+            if prefix + name in state_dict:
+                saved = state_dict[prefix + name]
+                setattr(self, name, saved.new_empty(saved.shape, device=self.count.device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _set_keys(self, group, observation_key, action_key, probs_key, advantage_key,
+                  relevance_key) -> None:
+        """What a test reads, the batch's observations, actions, policy (``probs``) and
+        pairwise advantage ``[*B, M, M, 1]``, and where it writes the relevance."""
+        self.in_keys = [
+            observation_key or (group, "observation"),
+            action_key or (group, "action"),
+            probs_key or (group, "probs"),
+            advantage_key or (group, "pairwise_advantage"),
+        ]
+        self.out_keys = [relevance_key or (group, "relevance")]
+
+    def statistic(self) -> torch.Tensor:
+        """The test's ``z_ij`` ``[M, M]`` of the evidence so far (``nan`` before any)."""
+        raise NotImplementedError
+
+    def significance(self) -> torch.Tensor:
+        """The soft significance ``s_ij = σ(z_ij − z*)`` ``[M, M]`` of the evidence so far."""
+        return torch.sigmoid(self.statistic() - self.critical_z)
+
+    def relevance(self) -> torch.Tensor:
+        """``s_ij + 1 − max_k s_kj`` ``[M, M]``; all ones before any evidence."""
+        if not self.count.any():
+            return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
+        significance = self.significance()
+        return significance + 1 - significance.amax(-2, keepdim=True)
+
+    def _active(self, centred: torch.Tensor) -> torch.Tensor:
+        """Whether each agent's action variance ``E Σ_a c_ia²`` over the samples ``[N, M, A]``
+        of every rank's batch reaches ``min_action_variance`` ``[M]``."""
+        return self._mean(centred.pow(2).sum(-1).flatten(0, -2)) >= self.min_action_variance
+
+    def _fold(self, u: torch.Tensor, active: torch.Tensor) -> None:
+        """Fold one batch's evidence ``u`` ``[samples, M, M, ...]`` (every rank's) into the
+        running sums; the rows of the agents not ``active`` ``[M]`` keep theirs."""
+        if self.sum.shape != u.shape[1:]:
+            if self.count.any():
+                raise ValueError(
+                    f"the evidence changed shape: {tuple(self.sum.shape)} before, "
+                    f"{tuple(u.shape[1:])} now"
+                )
+            self.sum, self.sum_sq = u.new_zeros(u.shape[1:]), u.new_zeros(u.shape[1:])
+        samples = self._total(u.new_tensor(float(u.shape[0])))
+        keep = (~active).view(-1, *[1] * (u.dim() - 2))  # a frozen agent's rows
+        beta = self.smoothing
+        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + self._total(u.sum(0))))
+        self.sum_sq.copy_(
+            torch.where(keep, self.sum_sq, beta * self.sum_sq + self._total(u.pow(2).sum(0)))
+        )
+        self.count.copy_(torch.where(active, beta * self.count + samples, self.count))
+        self.count_sq.copy_(torch.where(active, beta**2 * self.count_sq + samples, self.count_sq))
+
+    def _moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The evidence's weighted mean and variance (unbiased for ``n_eff`` samples), like
+        ``sum``, and ``n_eff = (Σw)² / Σw²`` ``[M]``."""
+        trailing = [1] * (self.sum.dim() - 1)
+        count = self.count.clamp_min(1e-12).view(-1, *trailing)
+        # a weighted mean's variance is var Σw² / (Σw)²: n_eff = (Σw)² / Σw² samples
+        effective = self.count**2 / self.count_sq.clamp_min(1e-12)
+        n_eff = effective.view(-1, *trailing)
+        mean = self.sum / count
+        var = (self.sum_sq / count - mean**2) * n_eff / (n_eff - 1).clamp_min(1e-12)
+        return mean, var, effective
+
+
+class ActionTestRelevance(RunningTest):
     r"""Relevance from a randomised experiment on each agent's action: a running z-test.
 
     Decentralised agents draw their actions independently given the state, so agent i's
@@ -233,39 +360,12 @@ class ActionTestRelevance(RunningRelevance):
         advantage_key: NestedKey | None = None,
         relevance_key: NestedKey | None = None,
     ):
-        super().__init__(n_agents)
-        if not 0 <= smoothing < 1:
-            raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
-        if not min_action_variance >= 0:
-            raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
-        if not 0 < alpha < 1:
-            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+        # the sums of u_ij are [M, M, P]: P is known at the first batch
+        super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
+                         alpha=alpha, evidence_shape=None)
         self.state_conditioned = bool(state_conditioned)
         self.continuous_actions = bool(continuous_actions)
-        self.smoothing = float(smoothing)
-        self.min_action_variance = float(min_action_variance)
-        level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
-        self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²), no 1 − tiny
-        self.in_keys = [
-            observation_key or (group, "observation"),
-            action_key or (group, "action"),
-            probs_key or (group, "probs"),
-            advantage_key or (group, "pairwise_advantage"),
-        ]
-        self.out_keys = [relevance_key or (group, "relevance")]
-        # per agent i: the running (decayed) trajectory count and the sum of its squared
-        # weights [M], and the sums of u_ij, u_ij² [M, M, P] (P is known at the first batch)
-        self.register_buffer("count", torch.zeros(self.n_agents))
-        self.register_buffer("count_sq", torch.zeros(self.n_agents))
-        self.register_buffer("sum", torch.zeros(0))
-        self.register_buffer("sum_sq", torch.zeros(0))
-
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        for name in ("sum", "sum_sq"):  # sized by the first batch: take the saved size
-            if prefix + name in state_dict:
-                saved = state_dict[prefix + name]
-                setattr(self, name, saved.new_empty(saved.shape, device=self.count.device))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._set_keys(group, observation_key, action_key, probs_key, advantage_key, relevance_key)
 
     def statistic(self) -> torch.Tensor:
         """The standardised chi-square ``z_ij`` ``[M, M]`` of the evidence so far: ``nan``
@@ -273,13 +373,8 @@ class ActionTestRelevance(RunningRelevance):
         batch, or fewer than ``2k`` effective samples for its ``k`` informative features)."""
         if not self.count.any():
             return torch.full((self.n_agents, self.n_agents), float("nan"))
-        count = self.count.clamp_min(1e-12).view(-1, 1, 1)
-        # a weighted mean's variance is var Σw² / (Σw)²: n_eff = (Σw)² / Σw² samples
-        effective = self.count**2 / self.count_sq.clamp_min(1e-12)
+        mean, var, effective = self._moments()
         n_eff = effective.view(-1, 1, 1)
-        mean = self.sum / count
-        # the weighted variance, unbiased for n_eff samples
-        var = (self.sum_sq / count - mean**2) * n_eff / (n_eff - 1).clamp_min(1e-12)
         # a feature that never varies (a constant observation) carries no evidence: not in k
         informative = var > 1e-8 * var.amax(-1, keepdim=True).clamp_min(1e-30)
         k = informative.sum(-1).double()
@@ -290,18 +385,6 @@ class ActionTestRelevance(RunningRelevance):
         z = ((chi2.double() / k) ** (1 / 3) - (1 - 2 / (9 * k))) / (2 / (9 * k)) ** 0.5
         enough = (effective.view(-1, 1) >= 2 * k) & (self.count.view(-1, 1) > 0)
         return torch.where(enough & informative.any(-1), z, float("-inf")).float()
-
-    def relevance(self) -> torch.Tensor:
-        """``s_ij + 1 − max_k s_kj`` with ``s = σ(z − z*)``, ``[M, M]``; all ones before any
-        batch."""
-        if not self.count.any():
-            return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
-        significance = self.significance()
-        return significance + 1 - significance.amax(-2, keepdim=True)
-
-    def significance(self) -> torch.Tensor:
-        """The soft significance ``s_ij = σ(z_ij − z*)`` ``[M, M]`` of the evidence so far."""
-        return torch.sigmoid(self.statistic() - self.critical_z)
 
     @torch.no_grad()
     def update(
@@ -328,8 +411,7 @@ class ActionTestRelevance(RunningRelevance):
         )
         with torch.autocast(probs.device.type, enabled=False):
             centred = (onehot - probs).float()
-            variance = self._mean(centred.pow(2).sum(-1).flatten(0, -2))
-            active = variance >= self.min_action_variance
+            active = self._active(centred)
             if not self.continuous_actions:  # Σ_a c_a = 0: the last choice adds nothing
                 centred = centred[..., :-1]
             features = self._features(observation.float(), centred)  # [*B, M, P]
@@ -339,25 +421,7 @@ class ActionTestRelevance(RunningRelevance):
             else:  # frames
                 features, advantage = features.unsqueeze(1), advantage.unsqueeze(1)
             u = torch.einsum("stip,stij->sijp", features, advantage)  # [samples, M, M, P]
-        if self.sum.shape != u.shape[1:]:
-            if self.count.any():
-                raise ValueError(
-                    f"the features changed size: {self.sum.shape[-1]} before, "
-                    f"{u.shape[-1]} now"
-                )
-            self.sum = u.new_zeros(u.shape[1:])
-            self.sum_sq = u.new_zeros(u.shape[1:])
-        u_sum, u_sum_sq, samples = self._total(u.sum(0)), self._total(u.pow(2).sum(0)), u.shape[0]
-        if self.sum_over_ranks is not None:
-            samples = self._total(u.new_tensor(float(samples)))
-        keep = (~active).view(-1, 1, 1)  # a frozen agent's rows keep their evidence
-        beta = self.smoothing
-        self.sum.copy_(torch.where(keep, self.sum, beta * self.sum + u_sum))
-        self.sum_sq.copy_(torch.where(keep, self.sum_sq, beta * self.sum_sq + u_sum_sq))
-        self.count.copy_(torch.where(~active, self.count, beta * self.count + samples))
-        self.count_sq.copy_(
-            torch.where(~active, self.count_sq, beta**2 * self.count_sq + samples)
-        )
+        self._fold(u, active)
 
     def _features(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:
         if not self.state_conditioned:
