@@ -83,3 +83,23 @@ def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatc
         torch.set_num_threads(threads)
     assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.9
+
+
+def test_the_learned_effect_finds_paired_agents_partners(train, tmp_path, monkeypatch):
+    """3 840 episodes on paired agents (M = 8) with ActionEffectRelevance
+    (algorithm=prd_ac_effect): the held-out test of the network's effects ranks the partners
+    above nearly every other pair and the gate keeps them. This run ended at evidence AUC 0.98
+    and recall 1.00 (the documented seeds 0-2: docs/results.md, a learned action effect). One
+    thread, as the documented runs."""
+    monkeypatch.chdir(tmp_path)
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("prd_ac", overrides=["+task=paired_agents", "task.n_agents=8",
+                                            "algorithm=prd_ac_effect", *CPU_SCALE])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
+    assert final_mean(tmp_path, "train/relevance/recall") >= 0.95
