@@ -29,6 +29,17 @@ def final_mean(run: Path, metric: str, fraction: float = 0.1) -> float:
     return float(values[-max(1, int(len(values) * fraction)):].mean())
 
 
+def train_on_one_thread(train, cfg) -> None:
+    """Train with one thread, as the documented runs: the thread count changes how reductions
+    round, and so the trajectory."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, monkeypatch):
     """3 840 episodes on paired agents (M = 8): each stream's attention finds the partner.
 
@@ -75,12 +86,7 @@ def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatc
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("prd_ac", overrides=["+task=factory", "algorithm=prd_ac_action",
                                             *CPU_SCALE])
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        train(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    train_on_one_thread(train, cfg)
     assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.9
 
@@ -95,11 +101,6 @@ def test_the_learned_effect_finds_paired_agents_partners(train, tmp_path, monkey
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("prd_ac", overrides=["+task=paired_agents", "task.n_agents=8",
                                             "algorithm=prd_ac_effect", *CPU_SCALE])
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        train(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    train_on_one_thread(train, cfg)
     assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.95
