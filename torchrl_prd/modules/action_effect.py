@@ -240,6 +240,8 @@ class ActionEffectRelevance(RunningTest):
                 self._test(observation, centred, advantage, samples)
             self._update_statistics(observation, advantage)
             scaled = advantage / self.advantage_var.clamp_min(1e-12).sqrt()  # per stream j
+        # the gradients are averaged over the ranks: their number, summed once per batch
+        ranks = None if self.sum_over_ranks is None else self._total(observation.new_ones(()))
         with torch.enable_grad(), torch.autocast(probs.device.type, enabled=False):
             for _ in range(self.fit_steps):
                 index = torch.randperm(len(observation), device=observation.device)
@@ -247,8 +249,7 @@ class ActionEffectRelevance(RunningTest):
                 self.optimizer.zero_grad(set_to_none=True)
                 fit = self.fit_loss(observation[index], centred[index], scaled[index])
                 fit.backward()
-                if self.sum_over_ranks is not None:  # the mean of every rank's gradient
-                    ranks = self._total(fit.new_ones(()))
+                if ranks is not None:  # the mean of every rank's gradient
                     for parameter in self.parameters():
                         if parameter.grad is not None:
                             parameter.grad.copy_(self._total(parameter.grad) / ranks)
@@ -276,9 +277,7 @@ class ActionEffectRelevance(RunningTest):
         # the population variance: ranks holding the same frames standardise exactly alike
         var = (self._mean(frames.pow(2)) - mean.pow(2)).clamp_min(0)
         stream = advantage.reshape(-1, self.n_agents)  # [N·M(i), M(j)]
-        stream_var = self._total(stream.pow(2).sum(0)) / self._total(
-            stream.new_tensor(float(len(stream)))
-        )
+        stream_var = self._mean(stream.pow(2))
         first = self.batches == 0
         beta = torch.where(first, 0.0, self.smoothing)
         self.observation_mean.copy_(beta * self.observation_mean + (1 - beta) * mean)

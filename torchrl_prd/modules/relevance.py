@@ -14,9 +14,9 @@ here.
 - :class:`ActionTestRelevance` tests actions: a running z-test of the pairwise advantage
   ``Â_ij`` against agent i's centred action, a randomised experiment because decentralised
   actions are drawn independently given the state.
-- :class:`~torchrl_prd.modules.action_effect.ActionEffectRelevance` tests actions by a
-  regression: a pairwise network, shared by the pairs, fitted to ``Â_ij`` against agent i's
-  centred action.
+- :class:`~torchrl_prd.modules.action_effect.ActionEffectRelevance` tests a learned direction
+  instead: a pairwise network, shared by the pairs, fitted to ``Â_ij`` against agent i's
+  centred action, its predictions tested on the next batch.
 
 An estimator that learns across batches subclasses :class:`RunningRelevance` (like TorchRL's
 ``VecNorm``, a running estimate in buffers): its forward gates a batch with the estimate of the
