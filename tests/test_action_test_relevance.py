@@ -158,6 +158,36 @@ def test_a_stream_without_an_established_influencer_keeps_every_agent():
                                            [False, True, True]]))
 
 
+def test_hold_keeps_an_established_influence_after_its_evidence_fades():
+    """The supply edges are found, then the actions stop mattering (an exploration that has
+    shrunk): without hold the significance fades and every stream falls back to every agent;
+    hold = 1 keeps the edges found (a null pair that crosses the critical value in one of the
+    60 looks is held too: at most one here); a hold below 1 lets them go, later."""
+    g = torch.Generator().manual_seed(7)
+    strong = [toy_batch(generator=g, effect=1.0) for _ in range(5)]
+    faded = [toy_batch(generator=g, effect=0.0) for _ in range(60)]
+    estimators = {hold: ActionTestRelevance(3, hold=hold) for hold in (0.0, 0.9, 1.0)}
+
+    def kept(estimator):  # PRD's rule on the relevance
+        return relevant_pairs(estimator.relevance(), 0.01, 0.5)
+
+    for hold, estimator in estimators.items():
+        for batch in strong:
+            estimator.update(*batch)
+        assert torch.equal(kept(estimator), SUPPLY), hold
+        for batch in faded:
+            estimator.update(*batch)
+    now = estimators[0.0]
+    assert (now.significance()[SUPPLY] < 0.5).all()  # the evidence has faded
+    assert kept(now).all()  # back to Shared-AC's credit
+    held = kept(estimators[1.0])
+    assert held[SUPPLY].all() and held[~SUPPLY].sum() <= 1, held
+    assert kept(estimators[0.9]).all()  # 0.9^60: let go
+    restored = ActionTestRelevance(3, hold=1.0)
+    restored.load_state_dict(estimators[1.0].state_dict())
+    torch.testing.assert_close(restored.relevance(), estimators[1.0].relevance())
+
+
 def test_a_near_deterministic_agent_keeps_its_rows():
     g = torch.Generator().manual_seed(3)
     estimator = ActionTestRelevance(3, min_action_variance=0.05)
@@ -200,6 +230,7 @@ def test_the_state_survives_a_checkpoint():
         ({"smoothing": 1.0}, "smoothing"),
         ({"min_action_variance": -1.0}, "min_action_variance"),
         ({"alpha": 0.0}, "alpha"),
+        ({"hold": 1.5}, "hold"),
     ],
 )
 def test_bad_options_are_named(kwargs, message):

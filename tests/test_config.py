@@ -82,7 +82,7 @@ def test_the_relevance_section_mirrors_the_estimator_constructor():
     for field in dataclasses.fields(RelevanceConfig):
         if field.name not in ("estimator", "effect"):
             assert recipe[field.name] == test[field.name].default, field.name
-    for name in ("smoothing", "min_action_variance", "alpha"):
+    for name in ("smoothing", "min_action_variance", "alpha", "hold"):
         assert recipe[name] == effect[name].default, name
     for field in dataclasses.fields(ActionEffectConfig):
         argument = {"fit_lr": "lr"}.get(field.name, field.name)

@@ -98,6 +98,9 @@ class ActionEffectRelevance(RunningTest):
         smoothing (float): the running sums' decay per batch, in ``[0, 1)``. Defaults to 0.95.
         min_action_variance (float): the freeze floor, ``≥ 0``. Defaults to 0.05.
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``. Defaults to 0.05.
+        hold (float): the held significance's decay per batch, in ``[0, 1]``
+            (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 0: the current
+            significance.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``,
@@ -124,6 +127,7 @@ class ActionEffectRelevance(RunningTest):
         smoothing: float = 0.95,
         min_action_variance: float = 0.05,
         alpha: float = 0.05,
+        hold: float = 0.0,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
@@ -132,7 +136,7 @@ class ActionEffectRelevance(RunningTest):
         relevance_key: NestedKey | None = None,
     ):
         super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
-                         alpha=alpha)
+                         alpha=alpha, hold=hold)
         for name, value in [("observation_dim", observation_dim), ("n_actions", n_actions),
                             ("hidden", hidden), ("fit_steps", fit_steps),
                             ("minibatch_pairs", minibatch_pairs)]:

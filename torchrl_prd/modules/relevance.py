@@ -163,11 +163,21 @@ class RunningTest(RunningRelevance):
     stream with an established influencer keeps the agents near significance and a stream
     with none keeps every agent until one emerges.
 
+    The evidence follows the current policy, and an influence's evidence fades as the
+    policy's exploration shrinks; when every influencer of a stream has faded, the stream
+    falls back to every agent. ``hold`` keeps what was found: the relevance reads
+    ``max(s_ij, h_ij)``, with the held significance ``h_ij ← max(s_ij [z_ij > z*_t],
+    hold · h_ij)`` after batch t (0: the current significance; 1: an influence once established
+    stays). A pair is held only past ``z*_t = Φ^{-1}(1 − α / (M² t (t + 1)))``: the levels
+    sum to α over the batches and pairs, so that looking at the nulls' fluctuations once a
+    batch holds no false pair with probability about ``1 − α`` or more (a union bound).
+
     Args:
         n_agents (int): M.
         smoothing (float): β in ``[0, 1)``.
         min_action_variance (float): the freeze floor, ``≥ 0``.
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``.
+        hold (float): the held significance's decay per batch, in ``[0, 1]``.
         evidence_shape (tuple): the trailing shape of ``u_ij`` past ``[M, M]``; ``None``: known
             at the first batch (the buffers are then sized by it, and by a checkpoint).
     """
@@ -179,6 +189,7 @@ class RunningTest(RunningRelevance):
         smoothing: float,
         min_action_variance: float,
         alpha: float,
+        hold: float = 0.0,
         evidence_shape: tuple[int, ...] | None = (),
     ):
         super().__init__(n_agents)
@@ -188,9 +199,13 @@ class RunningTest(RunningRelevance):
             raise ValueError(f"min_action_variance must be >= 0, got {min_action_variance}")
         if not 0 < alpha < 1:
             raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+        if not 0 <= hold <= 1:
+            raise ValueError(f"hold must be in [0, 1], got {hold}")
+        self.hold = float(hold)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
         level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
+        self.alpha = float(alpha)
         self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²), no 1 − tiny
         # per agent i: the running (decayed) sample count and the sum of its squared weights
         # [M], and the sums of u_ij, u_ij² [M, M, ...]
@@ -199,6 +214,9 @@ class RunningTest(RunningRelevance):
         shape = (0,) if evidence_shape is None else (n_agents, n_agents, *evidence_shape)
         self.register_buffer("sum", torch.zeros(shape))
         self.register_buffer("sum_sq", torch.zeros(shape))
+        if self.hold > 0:  # the held significance h_ij after the last batch, and the batches
+            self.register_buffer("held", torch.zeros(n_agents, n_agents))
+            self.register_buffer("looks", torch.zeros(()))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in ("sum", "sum_sq"):  # sized by the first batch: take the saved size
@@ -228,10 +246,13 @@ class RunningTest(RunningRelevance):
         return torch.sigmoid(self.statistic() - self.critical_z)
 
     def relevance(self) -> torch.Tensor:
-        """``s_ij + 1 − max_k s_kj`` ``[M, M]``; all ones before any evidence."""
+        """``s_ij + 1 − max_k s_kj`` ``[M, M]`` (``s`` raised to the held significance with
+        ``hold``); all ones before any evidence."""
         if not self.count.any():
             return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
         significance = self.significance()
+        if self.hold > 0:
+            significance = torch.maximum(significance, self.held)
         return significance + 1 - significance.amax(-2, keepdim=True)
 
     def _active(self, centred: torch.Tensor) -> torch.Tensor:
@@ -258,6 +279,14 @@ class RunningTest(RunningRelevance):
         )
         self.count.copy_(torch.where(active, beta * self.count + samples, self.count))
         self.count_sq.copy_(torch.where(active, beta**2 * self.count_sq + samples, self.count_sq))
+        if self.hold > 0:
+            self.looks += 1
+            t = float(self.looks)
+            level = self.alpha / (self.n_agents**2 * t * (t + 1))
+            held_z = float(-torch.special.ndtri(torch.tensor(level, dtype=torch.float64)))
+            established = self.statistic().nan_to_num(float("-inf")) > held_z
+            significance = torch.where(established, self.significance(), 0.0)
+            self.held.copy_(torch.maximum(significance, self.hold * self.held))
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The evidence's weighted mean and variance (unbiased for ``n_eff`` samples), like
@@ -333,6 +362,9 @@ class ActionTestRelevance(RunningTest):
         smoothing (float): β in ``[0, 1)``. Defaults to 0.95.
         min_action_variance (float): the freeze floor, ``≥ 0``. Defaults to 0.05.
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``. Defaults to 0.05.
+        hold (float): the held significance's decay per batch, in ``[0, 1]``
+            (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 0: the current
+            significance.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``
@@ -353,6 +385,7 @@ class ActionTestRelevance(RunningTest):
         smoothing: float = 0.95,
         min_action_variance: float = 0.05,
         alpha: float = 0.05,
+        hold: float = 0.0,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
@@ -362,7 +395,7 @@ class ActionTestRelevance(RunningTest):
     ):
         # the sums of u_ij are [M, M, P]: P is known at the first batch
         super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
-                         alpha=alpha, evidence_shape=None)
+                         alpha=alpha, hold=hold, evidence_shape=None)
         self.state_conditioned = bool(state_conditioned)
         self.continuous_actions = bool(continuous_actions)
         self._set_keys(group, observation_key, action_key, probs_key, advantage_key, relevance_key)

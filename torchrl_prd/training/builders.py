@@ -94,7 +94,7 @@ def make_relevance_estimator(relevance: DictConfig, env: EnvBase):
         return ActionEffectRelevance(
             n_agents, obs_dim, n_actions, continuous_actions=continuous,
             smoothing=relevance.smoothing, min_action_variance=relevance.min_action_variance,
-            alpha=relevance.alpha,
+            alpha=relevance.alpha, hold=relevance.hold,
             hidden=effect.hidden, fit_steps=effect.fit_steps,
             minibatch_pairs=effect.minibatch_pairs, lr=effect.fit_lr,
             weight_decay=effect.weight_decay,

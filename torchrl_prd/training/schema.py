@@ -104,6 +104,7 @@ class RelevanceConfig:
     smoothing: float = MISSING  # action_test, action_effect: the per-batch decay β
     min_action_variance: float = MISSING  # action_test, action_effect: rows below it frozen
     alpha: float = MISSING  # action_test, action_effect: the family-wise level over M² pairs
+    hold: float = MISSING  # action_test, action_effect: the held significance's decay per batch
     effect: ActionEffectConfig = field(default_factory=ActionEffectConfig)  # action_effect
 
 
