@@ -179,13 +179,13 @@ def test_continuous_actions_find_the_supplier():
 
 
 def test_the_fit_resumes_exactly_from_a_checkpoint():
-    """The optimiser's moments travel in the state dict: a restored estimator fits the next
-    batch as the original does."""
+    """The optimiser's moments and the held significance travel in the state dict: a
+    restored estimator fits and holds on the next batch as the original does."""
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(5)
-    estimator = ActionEffectRelevance(M, OBS, A)
+    estimator = ActionEffectRelevance(M, OBS, A, hold=1.0)
     estimator(as_td(*toy_batch(generator=g)))
-    restored = ActionEffectRelevance(M, OBS, A)
+    restored = ActionEffectRelevance(M, OBS, A, hold=1.0)
     restored.load_state_dict(estimator.state_dict())
     batch = as_td(*toy_batch(generator=g))
     torch.manual_seed(1)
@@ -193,6 +193,7 @@ def test_the_fit_resumes_exactly_from_a_checkpoint():
     torch.manual_seed(1)
     restored(batch.clone())
     torch.testing.assert_close(restored.statistic(), estimator.statistic())
+    torch.testing.assert_close(restored.relevance(), estimator.relevance())  # and what it held
     torch.testing.assert_close(restored.head.weight, estimator.head.weight)
 
 
