@@ -163,14 +163,14 @@ class RunningTest(RunningRelevance):
     stream with an established influencer keeps the agents near significance and a stream
     with none keeps every agent until one emerges.
 
-    The evidence follows the current policy, and an influence's evidence fades as the
-    policy's exploration shrinks; when every influencer of a stream has faded, the stream
-    falls back to every agent. ``hold`` keeps what was found: the relevance reads
-    ``max(s_ij, h_ij)``, with the held significance ``h_ij ← max(s_ij [z_ij > z*_t],
-    hold · h_ij)`` after batch t (0: the current significance; 1: an influence once established
-    stays). A pair is held only past ``z*_t = Φ^{-1}(1 − α / (M² t (t + 1)))``: the levels
-    sum to α over the batches and pairs, so that looking at the nulls' fluctuations once a
-    batch holds no false pair with probability about ``1 − α`` or more (a union bound).
+    The evidence follows the current policy, and an influence's evidence can fade as the
+    policy changes; when a stream's influencers have all faded below the gate's share, the
+    stream falls back to every agent. ``hold`` keeps what was found: the relevance reads
+    ``max(s_ij, h_ij)``, with ``h_ij ← max([z_ij > z*_t], hold · h_ij)`` after batch t (0: the
+    current significance; 1: an influence once established stays, as if fully significant).
+    A pair is held only past ``z*_t = Φ^{-1}(1 − α / (M² t (t + 1)))``, levels that sum to α
+    over the pairs and batches, so that looking once a batch holds no null pair with
+    probability about ``1 − α`` or more (a union bound).
 
     Args:
         n_agents (int): M.
@@ -285,8 +285,7 @@ class RunningTest(RunningRelevance):
             level = self.alpha / (self.n_agents**2 * t * (t + 1))
             held_z = float(-torch.special.ndtri(torch.tensor(level, dtype=torch.float64)))
             established = self.statistic().nan_to_num(float("-inf")) > held_z
-            significance = torch.where(established, self.significance(), 0.0)
-            self.held.copy_(torch.maximum(significance, self.hold * self.held))
+            self.held.copy_(torch.maximum(established.float(), self.hold * self.held))
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The evidence's weighted mean and variance (unbiased for ``n_eff`` samples), like
