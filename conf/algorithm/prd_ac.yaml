@@ -21,8 +21,8 @@ relevance:               # the estimator of how much agent i's action matters to
   smoothing: 0.95       # action_test, action_effect: per-batch decay of the estimate (~20 batches)
   min_action_variance: 0.05  # action_test, action_effect: an agent's rows are frozen below it
   alpha: 0.05           # action_test, action_effect: family-wise level of the significance (M² pairs)
-  hold: 0.0             # action_test, action_effect: a pair's significance kept per batch (max of
-                        # the current and hold x the held); 1: an influence once found stays
+  hold: 1.0             # action_test, action_effect: the decay per batch of a found influence
+                        # (1: it stays, measured better at M = 30; 0: the current evidence alone)
   effect:               # action_effect: the effect network and its fit
     hidden: 64
     fit_steps: 16       # Adam steps per batch

@@ -99,8 +99,8 @@ class ActionEffectRelevance(RunningTest):
         min_action_variance (float): the freeze floor, ``≥ 0``. Defaults to 0.05.
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``. Defaults to 0.05.
         hold (float): the held significance's decay per batch, in ``[0, 1]``
-            (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 0: the current
-            significance.
+            (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 1: an influence
+            once established stays (0: the current significance).
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``,
@@ -127,7 +127,7 @@ class ActionEffectRelevance(RunningTest):
         smoothing: float = 0.95,
         min_action_variance: float = 0.05,
         alpha: float = 0.05,
-        hold: float = 0.0,
+        hold: float = 1.0,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,

@@ -338,8 +338,11 @@ class ActionTestRelevance(RunningTest):
     while the policy moves. Late in training a policy becomes near-deterministic and ``c_i``
     vanishes: agent i's rows are frozen (their sums kept) while its action variance
     ``E Σ_a c_ia²`` (``1 − Σ_a π_a²`` for a categorical policy) is below
-    ``min_action_variance``, so a converged policy keeps the pairs it learned from. Before any
-    batch every pair is relevant (all ones).
+    ``min_action_variance``, so a converged policy keeps the pairs it learned from. A pair's
+    evidence can also fade while the policy still explores (at paired agents M = 30 the
+    partners' z fell from 20 to about 2 over 10 000 episodes): ``hold`` keeps an influence
+    once established (:class:`RunningTest`). Before any batch every pair is relevant (all
+    ones).
 
     In data-parallel training (:class:`~torchrl_prd.distributed.DataParallel`) the batch is
     every rank's: the sums, the observations' standardisation and the action variance are
@@ -362,8 +365,8 @@ class ActionTestRelevance(RunningTest):
         min_action_variance (float): the freeze floor, ``≥ 0``. Defaults to 0.05.
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``. Defaults to 0.05.
         hold (float): the held significance's decay per batch, in ``[0, 1]``
-            (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 0: the current
-            significance.
+            (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 1: an influence
+            once established stays (0: the current significance).
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``
@@ -384,7 +387,7 @@ class ActionTestRelevance(RunningTest):
         smoothing: float = 0.95,
         min_action_variance: float = 0.05,
         alpha: float = 0.05,
-        hold: float = 0.0,
+        hold: float = 1.0,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
