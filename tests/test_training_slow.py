@@ -78,10 +78,11 @@ def test_embedded_default_climbs_as_the_readme_says_and_holds(train, tmp_path, m
 def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatch):
     """3 840 episodes on factory (M = 9) with ActionTestRelevance (algorithm=prd_ac_action):
     the evidence ranks every supplier of an assembler above every other pair, where the
-    attention's AUC is 0.47-0.88. With one thread, as the documented runs, seeds 0-4 ended at
-    evidence AUC 0.96-1.00 and recall 0.78-1.00, seed 0 at 0.96 / 1.00 (docs/results.md,
-    relevance that tests actions). One thread pins the trajectory: at two, seed 0's reductions
-    round differently and it ends at AUC 0.90 and recall 0.33, below the five seeds' range."""
+    attention's AUC is 0.47-0.88. With one thread, as the documented runs, and hold = 1 (the
+    default), seed 0 ended at evidence AUC 1.00 and recall 1.00; seeds 0-4 at 0.66-1.00, two
+    of them losing part of the chain late as its evidence fades (docs/results.md, hold at
+    Fig. 2's scale; without hold 0.96-1.00). One thread pins the trajectory: at two, seed 0's
+    reductions round differently (without hold it then ended at AUC 0.90, recall 0.33)."""
     monkeypatch.chdir(tmp_path)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("prd_ac", overrides=["+task=factory", "algorithm=prd_ac_action",
