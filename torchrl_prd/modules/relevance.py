@@ -45,6 +45,11 @@ __all__ = [
 RELEVANCE_ESTIMATORS = ("attention", "action_test", "action_effect")
 
 
+def _upper_normal_quantile(level: float) -> float:
+    """``Φ⁻¹(1 − level)``, in float64 and without forming ``1 − level`` (a tiny level)."""
+    return float(-torch.special.ndtri(torch.tensor(level, dtype=torch.float64)))
+
+
 class AttentionRelevance(TensorDictModuleBase):
     """Relevance = the critic's attention, ``r_ij = w_ij`` (paper, Sec. IV-A).
 
@@ -204,9 +209,8 @@ class RunningTest(RunningRelevance):
         self.hold = float(hold)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
-        level = torch.tensor(alpha / n_agents**2, dtype=torch.float64)
         self.alpha = float(alpha)
-        self.critical_z = float(-torch.special.ndtri(level))  # Φ⁻¹(1 − α/M²), no 1 − tiny
+        self.critical_z = _upper_normal_quantile(alpha / n_agents**2)  # Φ⁻¹(1 − α/M²)
         # per agent i: the running (decayed) sample count and the sum of its squared weights
         # [M], and the sums of u_ij, u_ij² [M, M, ...]
         self.register_buffer("count", torch.zeros(self.n_agents))
@@ -262,7 +266,8 @@ class RunningTest(RunningRelevance):
 
     def _fold(self, u: torch.Tensor, active: torch.Tensor) -> None:
         """Fold one batch's evidence ``u`` ``[samples, M, M, ...]`` (every rank's) into the
-        running sums; the rows of the agents not ``active`` ``[M]`` keep theirs."""
+        running sums, the rows of the agents not ``active`` ``[M]`` keeping theirs, and update
+        what is held."""
         if self.sum.shape != u.shape[1:]:
             if self.count.any():
                 raise ValueError(
@@ -280,12 +285,16 @@ class RunningTest(RunningRelevance):
         self.count.copy_(torch.where(active, beta * self.count + samples, self.count))
         self.count_sq.copy_(torch.where(active, beta**2 * self.count_sq + samples, self.count_sq))
         if self.hold > 0:
-            self.looks += 1
-            t = float(self.looks)
-            level = self.alpha / (self.n_agents**2 * t * (t + 1))
-            held_z = float(-torch.special.ndtri(torch.tensor(level, dtype=torch.float64)))
-            established = self.statistic().nan_to_num(float("-inf")) > held_z
-            self.held.copy_(torch.maximum(established.float(), self.hold * self.held))
+            self._update_held()
+
+    def _update_held(self) -> None:
+        """After batch t's evidence: hold the pairs past ``z*_t = Φ⁻¹(1 − α / (M² t (t + 1)))``,
+        decay the others' held value by ``hold``."""
+        self.looks += 1
+        t = float(self.looks)
+        held_z = _upper_normal_quantile(self.alpha / (self.n_agents**2 * t * (t + 1)))
+        established = self.statistic().nan_to_num(float("-inf")) > held_z
+        self.held.copy_(torch.maximum(established.float(), self.hold * self.held))
 
     def _moments(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The evidence's weighted mean and variance (unbiased for ``n_eff`` samples), like
