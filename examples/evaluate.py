@@ -8,8 +8,8 @@ Rebuilds the run's actor (and loss, for the critic) from the config stored in it
 (of a run directory: ``checkpoints/last.pt``, else the latest ``iterationN.pt``), plays ``--episodes`` episodes at once --
 greedy, the mode of each agent's categorical, or sampled with ``--stochastic`` -- and prints
 the mean team reward per episode and the task's infos (at_goal, collisions ...). ``--gif``
-draws episode ``--env-index``; for a PRD-family run every frame also shows the critic's
-relevant sets, ``w_ij > ε`` at the run's ε, as arrows i -> j (agent i credited with r_j).
+draws episode ``--env-index``; for a PRD-family run every frame also shows the relevant sets,
+``r_ij > ε`` of the run's relevance at its ε, as arrows i -> j (agent i credited with r_j).
 """
 from __future__ import annotations
 
@@ -128,9 +128,9 @@ def main(argv=None) -> dict[str, float]:
         write_gif(frames, args.gif, fps=args.fps)
         arrows = ""
         if draws_relevance:
-            arrows = f"; arrows i -> j where w_ij > ε = {float(run.loss.relevance_threshold):.4g}"
+            arrows = f"; arrows i -> j where r_ij > ε = {float(run.loss.relevance_threshold):.4g}"
             if run.loss.relative_threshold > 0:
-                arrows += f" and w_ij ≥ {run.loss.relative_threshold:g} max_k w_kj"
+                arrows += f" and r_ij ≥ {run.loss.relative_threshold:g} max_k r_kj"
         print(f"wrote {args.gif}: {len(frames)} frames of episode {args.env_index}{arrows}")
     return metrics
 

@@ -16,14 +16,15 @@ Each figure is a Hydra multirun of ``examples/prd_ac.py`` (runs land in
 ``examples/grad_variance.py``; ``--tasks``, ``--algorithms`` and ``--seeds`` run a subset.
 ``fig3`` reuses the paired-agents PRD-AC, Shared-AC and COMA runs
 of ``fig2`` at CPU scale (same task size and settings), ``fig4`` the Shared-AC run's
-checkpoints, ``relevance`` the PRD-AC runs' logs: run ``fig2`` first. ``paired30`` is
+checkpoints, ``relevance`` the PRD-AC runs' logs (both estimators): run ``fig2`` first. ``paired30`` is
 self-contained: PRD-AC and Shared-AC on paired agents at the paper's M = 30 for 10 240
 episodes (3 seeds at CPU scale), then the gradient-variance ratio along the Shared-AC run.
 ``baselines`` is self-contained too: PRD-AC and ``prd_ppo`` next to the users' baselines MAPPO
 and IPPO (TorchRL's ClipPPOLoss, same actor) on the paper's tasks and two tasks from outside
 (VMAS navigation, PettingZoo/mpe2 simple_spread), ending in ``baselines.md``: final team reward,
 mean ± std across seeds, one row per task and one column per algorithm. ``variants`` (self-
-contained) runs PRD-AC, Shared-AC and Greedy-AC where our Fig. 2 and the paper's differ:
+contained) runs the paper's PRD-AC (``prd_ac_attention``), Shared-AC and Greedy-AC where our
+Fig. 2 and the paper's differ:
 collision v3 at the paper's 24 agents with our and the published indexing, social dilemma at
 its 32 agents in both layouts, collision v1 and v2 at 4x the episodes, and the six tasks with
 the paper's update schedule (about one actor step per episode); one sweep directory and one
@@ -58,14 +59,15 @@ PAIRED30 = {
 }
 FIG2_TASKS = ["paired_agents", "collision_v1", "collision_v2", "collision_v3", "social_dilemma",
               "factory"]
-FIG2_ALGORITHMS = "prd_ac,shared_ac,greedy_ac,coma"
+# the paper's PRD-AC is prd_ac_attention; prd_ac is the library's (relevance that tests actions)
+FIG2_ALGORITHMS = "prd_ac,prd_ac_attention,shared_ac,greedy_ac,coma"
 FIG3_EXTRA = "shared_ac_mc,global_gae,coma_indiv"
 BASELINE_TASKS = [*FIG2_TASKS, "vmas/navigation", "pettingzoo/simple_spread"]
 BASELINE_ALGORITHMS = "prd_ac,prd_ppo,mappo,ippo"
 # the external tasks at their own default sizes, written out so that runs group by size
 EXTERNAL_SIZES = {"vmas/navigation": 4, "pettingzoo/simple_spread": 3}
 FIGURES = ("fig2", "fig3", "fig4", "relevance", "paired30", "baselines", "variants")
-VARIANT_ALGORITHMS = "prd_ac,shared_ac,greedy_ac"
+VARIANT_ALGORITHMS = "prd_ac_attention,shared_ac,greedy_ac"  # the paper's PRD-AC, as published
 # the paper's update schedule: 32 joint steps per 32-episode batch, PPO's ratio clip
 PAPER_SCHEDULE = ("algorithm.minibatches=32", "algorithm.clip_epsilon=0.2")
 RELEVANCE_METRICS = ("precision", "recall", "influencer_mass", "top1_accuracy", "set_size")
@@ -137,7 +139,8 @@ def commands(figure: str, scale: dict, out: Path, tasks: list[str] | None = None
     if figure == "fig4":
         return [variance_command(fig2 / "paired_agents" / "shared_ac" / "seed0", out / "fig4")]
     if figure == "relevance":
-        prd_runs = [str(fig2 / task / "prd_ac") for task in tasks or FIG2_TASKS]
+        prd_runs = [str(fig2 / task / name) for task in tasks or FIG2_TASKS
+                    for name in ("prd_ac", "prd_ac_attention")]
         return [
             plot_command(*prd_runs, "--metric", f"train/relevance/{metric}", "--out",
                          str(out / "relevance" / f"{metric}.png"), "--csv",
@@ -256,7 +259,8 @@ def fig2_inputs(figure: str, scale: dict, out: Path, tasks: list[str] | None) ->
     if figure == "fig4":
         return [fig2 / "paired_agents" / "shared_ac" / "seed0"]
     if figure == "relevance":
-        return [fig2 / task / "prd_ac" for task in tasks or FIG2_TASKS]
+        return [fig2 / task / name for task in tasks or FIG2_TASKS
+                for name in ("prd_ac", "prd_ac_attention")]
     if figure == "fig3" and scale["paired"] == 8:
         return [fig2 / "paired_agents" / name for name in ("prd_ac", "shared_ac", "coma")]
     return []

@@ -226,14 +226,16 @@ def test_collect_episodes_is_seeded_samples_and_keeps_the_callers_rng():
 
 @pytest.fixture
 def fake_run(tmp_path):
-    """A run dir with a Shared-AC config and three checkpoints of random parameters."""
+    """A run dir with a Shared-AC config and three checkpoints of random parameters (the
+    attention's relevance: random weights prune streams, an action test without evidence
+    would not)."""
     from hydra import compose, initialize_config_dir
 
     from torchrl_prd.training import make_actor as build_actor, make_loss, make_task_env
     from torchrl_prd.training import save_checkpoint
 
     overrides = [
-        "algorithm=shared_ac", "task.n_agents=2", "task.max_steps=4", "model.actor_cells=[8]",
+        "algorithm=shared_ac", "algorithm.relevance.estimator=attention", "task.n_agents=2", "task.max_steps=4", "model.actor_cells=[8]",
         "model.prd_critic.embed_dim=8", "model.coma_critic.num_cells=[8]",
     ]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

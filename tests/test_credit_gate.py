@@ -81,7 +81,8 @@ def test_relative_threshold_keeps_what_is_near_the_stream_s_strongest_weight():
 
 
 def test_the_loss_uses_its_relative_threshold_for_the_gate_and_the_sets():
-    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), relative_threshold=0.6)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(W, A), relative_threshold=0.6,
+                   relevance_estimator="attention")
     loss.make_value_estimator(gamma=0.9, lmbda=0.7, critic_lmbda=0.5)
     expected = relevant_pairs(W, 0.01, 0.6)
     assert not torch.equal(expected, W > 0.01)  # the rule drops something here

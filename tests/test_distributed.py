@@ -29,16 +29,16 @@ from torchrl_prd.training.distributed import (
 WORLD = 2
 UPDATES = 2  # the second also reads the first's Adam moments and relevance evidence
 
-# one case per update path: the critic's own steps (some minibatches on one rank only), PPO
-# minibatches of frames, running relevance statistics, epochs on fixed advantages, COMA's
-# target critic
+# one case per update path: the critic's own steps (some minibatches on one rank only) with
+# the running relevance statistics of the default action test, PPO minibatches of frames, the
+# attention's relevance, epochs on fixed advantages, COMA's target critic
 EPSILON = "algorithm.relevance_threshold.start=0.01"  # relevant sets from the first batch
 CASES = {
     "prd_ac": ["algorithm=prd_ac", EPSILON, "algorithm.relevance_threshold.end=0.05",
                "algorithm.relevance_threshold.episodes=16"],  # ε moves with all episodes
     "prd_ac_minibatches": ["algorithm=prd_ac", EPSILON, "algorithm.minibatches=4",
                            "algorithm.clip_epsilon=0.2"],
-    "prd_ac_action": ["algorithm=prd_ac_action"],
+    "prd_ac_attention": ["algorithm=prd_ac_attention"],
     "mappo": ["algorithm=mappo"],
     "coma": ["algorithm=coma"],
 }

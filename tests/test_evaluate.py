@@ -39,7 +39,7 @@ def test_evaluate_prints_metrics_and_writes_the_gif(evaluate, run_dir, tmp_path,
     assert f"{metrics['eval/episode_reward']:.4f}" in out
     saved = load_checkpoint(run_dir / "checkpoints" / "last.pt")["loss"]
     epsilon = float(saved["relevance_threshold"])  # the run's ε when it stopped
-    for name in ("team reward per episode", "collisions", "at_goal", f"w_ij > ε = {epsilon:.4g}"):
+    for name in ("team reward per episode", "collisions", "at_goal", f"r_ij > ε = {epsilon:.4g}"):
         assert name in out
     assert np.isfinite(metrics["eval/episode_reward"])
     with Image.open(gif) as frames:

@@ -32,7 +32,7 @@ def run_script(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 def test_every_algorithm_trains_from_the_command_line(tmp_path):
     assert {"prd_ac", "shared_ac", "greedy_ac", "shared_ac_mc", "global_gae", "coma",
-            "coma_indiv", "prd_soft_ac", "prd_ppo", "prd_ac_action"} <= set(ALGORITHMS)
+            "coma_indiv", "prd_soft_ac", "prd_ppo", "prd_ac_attention"} <= set(ALGORITHMS)
     sweep = tmp_path / "sweep"
     proc = run_script(
         "-m", f"algorithm={','.join(ALGORITHMS)}", "+task=collision_v1", *TINY,
@@ -247,7 +247,7 @@ def test_reproduce_variants_runs_each_experiment_in_its_own_sweep_with_its_optio
         command = by_sweep[f"{task}_paper_schedule"]
         assert {"algorithm.minibatches=32", "algorithm.clip_epsilon=0.2"} <= set(command)
         assert "collector.iterations=120" in command
-    assert all("algorithm=prd_ac,shared_ac,greedy_ac" in command for command in trains)
+    assert all("algorithm=prd_ac_attention,shared_ac,greedy_ac" in command for command in trains)
     plots = [command for command in commands if command[1].endswith("plot.py")]
     assert len(plots) == len(trains)
     only_v3 = reproduce.commands("variants", reproduce.SCALES["cpu"], tmp_path, ["collision_v3"])

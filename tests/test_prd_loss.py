@@ -37,10 +37,11 @@ def expected_gate(mode, team=False):
 
 
 def build_loss(mode="prd", team_reward=False, **kwargs):
+    """The loss on the stub critic, its gate reading the stub's attention ``W``."""
     actor = make_actor(PerAgentLogits(M, A))
     loss = PRDLoss(
         actor, stub_critic(W, A), mode=mode, relevance_threshold=EPS, team_reward=team_reward,
-        **kwargs,
+        relevance_estimator="attention", **kwargs,
     )
     loss.make_value_estimator(gamma=GAMMA, lmbda=LMBDA, critic_lmbda=CRITIC_LMBDA)
     return loss

@@ -69,18 +69,51 @@ def test_the_gate_follows_the_estimator_not_the_attention():
                        relevance.expand(2, 5, M, M))
 
 
-def test_the_default_is_the_attention_and_changes_nothing():
+def test_the_attention_by_name_is_the_critics_weights_and_changes_nothing():
     weight = torch.tensor([[0.70, 0.004, 0.60], [0.296, 0.50, 0.395], [0.004, 0.496, 0.005]])
     torch.manual_seed(0)
-    default = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(weight, A))
-    assert isinstance(default.relevance_estimator, AttentionRelevance)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), stub_critic(weight, A),
+                   relevance_estimator="attention")
+    assert isinstance(loss.relevance_estimator, AttentionRelevance)
+    assert isinstance(PRDLoss.paper(make_actor(PerAgentLogits(M, A)), stub_critic(weight, A))
+                      .relevance_estimator, AttentionRelevance)
     td = make_batch((2, 5), M, OBS, A)
-    out = default.compute_advantage(td)
+    out = loss.compute_advantage(td)
     torch.testing.assert_close(out["agents", "relevance"], out["agents", "attention_weight"])
-    torch.testing.assert_close(default.relevance(td), weight.expand(2, 5, M, M))
-    assert float(default(td)["relevant_set_size"]) == pytest.approx(
-        default.credit_gate(weight).sum(-1).mean().item()
+    torch.testing.assert_close(loss.relevance(td), weight.expand(2, 5, M, M))
+    assert float(loss(td)["relevant_set_size"]) == pytest.approx(
+        loss.credit_gate(weight).sum(-1).mean().item()
     )
+
+
+def test_the_default_is_an_action_test_sized_by_the_critic():
+    """``PRDLoss(actor, critic)`` tests actions: M from the critic, the actor's action kind;
+    before any batch every pair is relevant (Shared-AC's credit), after one it has evidence."""
+    from torchrl_prd import ActionTestRelevance
+
+    torch.manual_seed(0)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8))
+    estimator = loss.relevance_estimator
+    assert isinstance(estimator, ActionTestRelevance)
+    assert estimator.n_agents == M and not estimator.continuous_actions and estimator.hold == 1
+    td = make_batch((64, 5), M, OBS, A)  # 64 trajectories: past 2 samples per feature
+    assert torch.equal(loss.relevant_set(td), torch.ones(64, 5, M, M, dtype=torch.bool))
+    assert float(loss(td)["relevant_set_size"]) == M
+    assert estimator.count.eq(64).all()  # the batch was folded in, one sample a trajectory
+    assert torch.isfinite(estimator.statistic()).all()
+
+
+def test_a_bad_estimator_name_or_a_critic_without_its_size_is_named():
+    actor = make_actor(PerAgentLogits(M, A))
+    with pytest.raises(ValueError, match="relevance_estimator must be 'action_test', "
+                                         "'attention' or a module, got 'attn'"):
+        PRDLoss(actor, stub_critic(UNIFORM, A), relevance_estimator="attn")
+    critic = stub_critic(UNIFORM, A)
+    del critic.n_agents, critic.module.n_agents  # a module's attributes are the wrapper's too
+    with pytest.raises(ValueError, match="reads M from the critic's n_agents, which "
+                                         "TensorDictModule does not have"):
+        PRDLoss(actor, critic)
+    PRDLoss(actor, critic, relevance_estimator="attention")  # the attention needs no M
 
 
 def test_an_estimator_reading_values_gets_the_current_critic():
@@ -105,9 +138,10 @@ def test_an_estimator_writing_the_wrong_layout_is_named():
         loss(make_batch((2, 5), M, OBS, A))
 
 
-def test_the_default_estimator_follows_the_loss_keys():
+def test_a_named_estimator_follows_the_loss_keys():
     """A critic writing its attention under another key, named with set_keys (and another
-    group): the gate still reads it, and the relevance lands under the loss's key."""
+    group): the attention's gate still reads it, the action test reads the group's keys and
+    the renamed advantage, and the relevance lands under the loss's key."""
     from conftest import StubPairwiseCritic
     from tensordict.nn import TensorDictModule
 
@@ -119,13 +153,22 @@ def test_the_default_estimator_follows_the_loss_keys():
         out_keys=[(group, "pairwise_value"), (group, "w")],
     )
     critic.n_agents = M
-    loss = PRDLoss(make_actor(PerAgentLogits(M, A), group=group), critic, group=group)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A), group=group), critic, group=group,
+                   relevance_estimator="attention")
     loss.set_keys(attention_weight=(group, "w"), relevance=(group, "r"))
     td = make_batch((2, 5), M, OBS, A, group=group)
     out = loss.compute_advantage(td)
     torch.testing.assert_close(out[group, "r"], weight.expand(2, 5, M, M))
     torch.testing.assert_close(loss.relevance(td), weight.expand(2, 5, M, M))
     assert torch.isfinite(loss(td)["loss_objective"])
+
+    tested = PRDLoss(make_actor(PerAgentLogits(M, A), group=group), critic, group=group)
+    tested.set_keys(advantage=(group, "adv"), relevance=(group, "r"))
+    assert tested.relevance_estimator.in_keys == [
+        (group, "observation"), (group, "action"), (group, "probs"), (group, "adv")
+    ]
+    out = tested.compute_advantage(td)
+    assert out[group, "r"].shape == (2, 5, M, M) and tested.relevance_estimator.count.all()
 
 
 class BatchCounter(RunningRelevance):

@@ -38,7 +38,8 @@ def test_epsilon_advances_per_episode_not_per_batch():
 
 def test_the_relative_threshold_reaches_the_loss_and_the_logged_sets(tmp_path):
     run = build(tiny_config("algorithm.relevance_threshold.relative=0.95",
-                            "algorithm.relevance_threshold.start=0.01"))
+                            "algorithm.relevance_threshold.start=0.01",
+                            "algorithm.relevance.estimator=attention"))  # ρ on the weights
     assert run.loss.relative_threshold == 0.95
     assert build(tiny_config()).loss.relative_threshold == 0.2  # conf/algorithm/prd_ac.yaml
     (data,) = collect(run, 1)
@@ -53,7 +54,7 @@ def test_the_relative_threshold_reaches_the_loss_and_the_logged_sets(tmp_path):
 
 
 def test_an_action_test_run_logs_its_evidence_beside_the_gates_relevance():
-    run = build(tiny_config("algorithm.relevance.estimator=action_test"))
+    run = build(tiny_config())  # the default estimator, the action test
     for data in collect(run, 2):
         run.update(data)
     M = data["agents", "observation"].shape[-2]
@@ -63,7 +64,7 @@ def test_an_action_test_run_logs_its_evidence_beside_the_gates_relevance():
     assert logged["train/relevance/evidence_auc"] == pytest.approx(
         attention_recovery(evidence.unsqueeze(0), graph)["influence_auc"])
     assert "train/relevance/evidence_auc" not in relevance_metrics(
-        build(tiny_config()).loss, data, graph)
+        build(tiny_config("algorithm=prd_ac_attention")).loss, data, graph)
 
 
 @pytest.mark.parametrize("algorithm", ["coma", "coma_indiv"])  # their target critics

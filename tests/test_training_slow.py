@@ -76,7 +76,7 @@ def test_embedded_default_climbs_as_the_readme_says_and_holds(train, tmp_path, m
 
 
 def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatch):
-    """3 840 episodes on factory (M = 9) with ActionTestRelevance (algorithm=prd_ac_action):
+    """3 840 episodes on factory (M = 9) with ActionTestRelevance (algorithm=prd_ac):
     the evidence ranks every supplier of an assembler above every other pair, where the
     attention's AUC is 0.47-0.88. With one thread, as the documented runs, and hold = 1 (the
     default), seed 0 ended at evidence AUC 1.00 and recall 1.00; seeds 0-4 at 0.66-1.00, two
@@ -85,7 +85,7 @@ def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatc
     reductions round differently (without hold it then ended at AUC 0.90, recall 0.33)."""
     monkeypatch.chdir(tmp_path)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("prd_ac", overrides=["+task=factory", "algorithm=prd_ac_action",
+        cfg = compose("prd_ac", overrides=["+task=factory", "algorithm=prd_ac",
                                             *CPU_SCALE])
     train_on_one_thread(train, cfg)
     assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95

@@ -1,5 +1,6 @@
-# PRD-AC: each agent keeps the reward streams j with attention w_ij > ε (paper, eq. 6) and,
-# measured better here (docs/results.md), at least a fifth of stream j's largest weight.
+# PRD-AC: each agent keeps the reward streams j whose relevance r_ij > ε (paper, eq. 6, with the
+# attention w_ij as r_ij) and, measured better here (docs/results.md), r_ij ≥ a fifth of stream
+# j's largest; r_ij is a test of agent i's action on stream j (relevance.estimator).
 # The PRD family (PRDLoss) inherits this file; shared keys are in conf/prd_ac.yaml's `algorithm`.
 name: prd_ac
 loss: prd               # PRDLoss (prd | coma | coma_indiv)
@@ -13,10 +14,11 @@ relevance_threshold:    # ε rises linearly from start to end over the first `ep
   episodes: 15000
   relative: 0.2         # ρ: j ∈ R_i also needs w_ij ≥ ρ max_k w_kj; 0: the paper's rule
 relevance:               # the estimator of how much agent i's action matters to stream j
-  estimator: attention  # attention: the critic's w_ij (paper) | action_test: a running z-test of
-                        # Â_ij against agent i's centred action (ActionTestRelevance) |
-                        # action_effect: a pairwise network's learned effect, tested on the next
-                        # batch (ActionEffectRelevance)
+  estimator: action_test  # action_test: a running z-test of Â_ij against agent i's centred
+                        # action (ActionTestRelevance; measured ahead of the attention on all six
+                        # tasks and at M = 30) | attention: the critic's w_ij (the paper;
+                        # algorithm=prd_ac_attention) | action_effect: a pairwise network's
+                        # learned effect, tested on the next batch (ActionEffectRelevance)
   state_conditioned: true   # action_test: the action crossed with agent i's observation
   smoothing: 0.95       # action_test, action_effect: per-batch decay of the estimate (~20 batches)
   min_action_variance: 0.05  # action_test, action_effect: an agent's rows are frozen below it

@@ -4,3 +4,5 @@ defaults:
   - _self_
 name: prd_soft_ac
 mode: prd_soft
+relevance:
+  estimator: attention  # the soft gate was measured on the attention's weights

@@ -9,11 +9,11 @@ and the critic's outputs (``pairwise_value``, ``attention_weight``) and writes `
 The loss detaches it: the gate passes no gradient. A new idea for relevance is one new module
 here.
 
-- :class:`AttentionRelevance`, the default, is the paper's: the critic's attention ``w_ij``.
-  It reads states: whose state predicts stream j, not whose action moves it.
-- :class:`ActionTestRelevance` tests actions: a running z-test of the pairwise advantage
-  ``Â_ij`` against agent i's centred action, a randomised experiment because decentralised
-  actions are drawn independently given the state.
+- :class:`AttentionRelevance` is the paper's: the critic's attention ``w_ij``. It reads
+  states: whose state predicts stream j, not whose action moves it.
+- :class:`ActionTestRelevance`, the default of :class:`~torchrl_prd.PRDLoss`, tests actions:
+  a running z-test of the pairwise advantage ``Â_ij`` against agent i's centred action, a
+  randomised experiment because decentralised actions are drawn independently given the state.
 - :class:`~torchrl_prd.modules.action_effect.ActionEffectRelevance` tests a learned direction
   instead: a pairwise network, shared by the pairs, fitted to ``Â_ij`` against agent i's
   centred action, its predictions tested on the next batch.

@@ -24,7 +24,9 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.utils import _cache_values, distance_loss
 
 from torchrl_prd.modules.action_spaces import sum_action_dims
-from torchrl_prd.modules.relevance import AttentionRelevance, RunningRelevance
+from torchrl_prd.modules.relevance import (
+    ActionTestRelevance, AttentionRelevance, RunningRelevance,
+)
 from torchrl_prd.objectives.credit_assignment import CreditAssignmentLoss
 from torchrl_prd.objectives.pairwise_gae import PairwiseGAE  # noqa: F401 (registers the estimator)
 from torchrl_prd.objectives.relevance import relevant_pairs
@@ -142,9 +144,9 @@ class PRDLoss(CreditAssignmentLoss):
             (``loss.relevance_threshold = 0.005``; see :class:`~torchrl_prd.LinearSchedule`).
             Defaults to 0.01.
         relative_threshold (float): ρ in ``[0, 1]``: a stream is in agent i's relevant set only
-            if also ``w_ij ≥ ρ max_k w_kj`` (:func:`relevant_pairs`), in every use of the sets
+            if also ``r_ij ≥ ρ max_k r_kj`` (:func:`relevant_pairs`), in every use of the sets
             (the gate, :meth:`relevant_set`). Defaults to 0.2, measured on all six tasks
-            (``docs/results.md``); 0 is the paper's ``w_ij > ε`` alone (:meth:`paper`).
+            (``docs/results.md``); 0 is the paper's ``r_ij > ε`` alone (:meth:`paper`).
         team_reward (bool): replace every reward stream by the sum of all agents' rewards.
         clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
             float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
@@ -156,11 +158,15 @@ class PRDLoss(CreditAssignmentLoss):
             means ``"mean"``, as in TorchRL.
         samples_mc_entropy (int): samples of the entropy estimate of a continuous policy
             without a closed-form entropy (``TanhNormal``). Defaults to 1, as in TorchRL.
-        relevance_estimator (TensorDictModuleBase, optional): writes the relevance
+        relevance_estimator (TensorDictModuleBase or str): writes the relevance
             ``("agents", "relevance")`` ``[*B, M, M]`` the gate reads, from the batch and the
-            critic's outputs (:mod:`torchrl_prd.modules.relevance`). Defaults to
-            :class:`~torchrl_prd.modules.relevance.AttentionRelevance`, the paper's
-            ``w_ij``.
+            critic's outputs (:mod:`torchrl_prd.modules.relevance`). ``"action_test"``
+            (default): :class:`~torchrl_prd.ActionTestRelevance` sized by the critic's
+            ``n_agents``, a test of whether a_i moves stream j, measured ahead of the
+            attention on all six tasks (``docs/results.md``); ``"attention"``:
+            :class:`~torchrl_prd.modules.relevance.AttentionRelevance`, the paper's ``w_ij``
+            (:meth:`paper`). A named estimator follows the loss's keys (``set_keys``); a
+            module keeps its own.
 
     Value estimation: ``loss.make_value_estimator("pairwise_gae", gamma=0.99, lmbda=0.98,
     critic_lmbda=0.8)`` (these are the defaults).
@@ -263,18 +269,46 @@ class PRDLoss(CreditAssignmentLoss):
         self.clip_epsilon = clip_epsilon
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
         self.relative_threshold = float(relative_threshold)
-        # the default follows the loss's keys (group, set_keys); a given one keeps its own
-        self._follows_keys = relevance_estimator is None
+        # a named estimator is built here and follows the loss's keys (group, set_keys); a
+        # given module keeps its own
+        self._follows_keys = isinstance(relevance_estimator, (str, type(None)))
         self.relevance_estimator = (
-            AttentionRelevance() if relevance_estimator is None else relevance_estimator
+            self._named_relevance_estimator(relevance_estimator or "action_test", critic_network)
+            if self._follows_keys
+            else relevance_estimator
         )
         self._forward_value_estimator_keys()
 
+    def _named_relevance_estimator(self, name: str, critic_network) -> TensorDictModuleBase:
+        """``"attention"``: the critic's ``w_ij``; ``"action_test"``: a test on actions, sized
+        by the critic's ``n_agents``."""
+        if name == "attention":
+            return AttentionRelevance()
+        if name != "action_test":
+            raise ValueError(
+                f"relevance_estimator must be 'action_test', 'attention' or a module, got {name!r}"
+            )
+        n_agents = getattr(critic_network, "n_agents", None)
+        if n_agents is None:
+            raise ValueError(
+                f"PRDLoss: relevance_estimator='action_test' (the default) reads M from the "
+                f"critic's n_agents, which {type(critic_network).__name__} does not have; pass "
+                f"relevance_estimator=ActionTestRelevance(M) or 'attention'"
+            )
+        return ActionTestRelevance(n_agents, continuous_actions=self.action_space.continuous)
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         super()._forward_value_estimator_keys(**kwargs)
-        if getattr(self, "_follows_keys", False):
-            self.relevance_estimator.in_keys = [self.tensor_keys.attention_weight]
-            self.relevance_estimator.out_keys = [self.tensor_keys.relevance]
+        if not getattr(self, "_follows_keys", False):
+            return
+        keys = self.tensor_keys
+        if isinstance(self.relevance_estimator, AttentionRelevance):
+            self.relevance_estimator.in_keys = [keys.attention_weight]
+        else:
+            self.relevance_estimator.in_keys = [
+                keys.observation, keys.action, keys.probs, keys.advantage
+            ]
+        self.relevance_estimator.out_keys = [keys.relevance]
 
     @classmethod
     def paper(cls, actor_network, critic_network, **kwargs) -> PRDLoss:
@@ -285,7 +319,8 @@ class PRDLoss(CreditAssignmentLoss):
         step per episode (batches of one episode, ``ActorCriticUpdater(...,
         critic_minibatch_episodes=0)``); ``kwargs`` override the rest.
         """
-        return cls(actor_network, critic_network, **{"relative_threshold": 0.0, **kwargs})
+        paper = {"relative_threshold": 0.0, "relevance_estimator": "attention"}
+        return cls(actor_network, critic_network, **{**paper, **kwargs})
 
     def _extra_in_keys(self) -> list[NestedKey]:
         return [self.tensor_keys.sample_log_prob] if self.clip_epsilon is not None else []

@@ -83,10 +83,10 @@ def make_actor(cfg: DictConfig, env: EnvBase):
 
 
 def make_relevance_estimator(relevance: DictConfig, env: EnvBase):
-    """The PRD family's relevance estimator (``algorithm.relevance``); ``None``: the loss's
-    default, the critic's attention."""
+    """The PRD family's relevance estimator (``algorithm.relevance``); ``"attention"``: the
+    loss builds it, on the critic's weights."""
     if relevance.estimator == "attention":
-        return None
+        return "attention"
     n_agents, obs_dim, n_actions = env_dims(env)
     continuous = has_continuous_actions(env)
     if relevance.estimator == "action_effect":
