@@ -48,8 +48,11 @@ def test_the_snippet_runs_and_its_updater_trains_both_networks():
 def test_the_snippet_as_printed_reaches_the_examples_relevant_sets():
     """As printed: paired agents M = 8, 120 batches of 32 episodes (3 840).
 
-    The example at this budget ends at precision 0.91 ± 0.02, recall 0.99 ± 0.01 and team
-    reward 6.33 ± 0.13 (5 seeds, docs/results.md).
+    As printed, with the default ActionTestRelevance, it ended at precision 1.00, recall 1.00
+    and team reward 7.49 on these four batches. The example at this budget (5 seeds, one
+    thread, docs/results.md) ends at precision 0.84, 0.54, 0.99, 1.00, 1.00, recall 1.00 and
+    team reward 6.41 ± 0.16: the bars are the issue's precision 0.9, recall within 0.02 and
+    the reward within one std of the example's.
     """
     ns = run_snippet()
     loss, env, actor, collector = ns["loss"], ns["env"], ns["actor"], ns["collector"]
@@ -62,6 +65,5 @@ def test_the_snippet_as_printed_reaches_the_examples_relevant_sets():
     reward = torch.stack(
         [batch["next", "agents", "reward"].sum((-3, -2, -1)).mean() for batch in batches]
     ).mean().item()
-    # within one std of the example's (as printed: 0.907 / 0.996)
-    assert precision >= 0.91 - 0.02 and recall >= 0.99 - 0.01, (precision, recall)
-    assert reward >= 6.33 - 0.13, reward
+    assert precision >= 0.9 and recall >= 0.98, (precision, recall)
+    assert reward >= 6.41 - 0.16, reward
