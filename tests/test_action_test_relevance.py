@@ -158,6 +158,26 @@ def test_a_stream_without_an_established_influencer_keeps_every_agent():
                                            [False, True, True]]))
 
 
+def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
+    """s_ij = σ((z_ij − z*) / width): next to an established influencer (z* + 4), a pair at
+    z* − 1 passes ρ = 0.2 (z ≥ z* − 1.39 width) at width 1 (the default) and not at 0.5; one
+    at z* − 0.5 passes both."""
+    z_star = ActionTestRelevance(3).critical_z
+    statistic = torch.full((3, 3), -10.0)
+    statistic[0, 0], statistic[1, 0], statistic[2, 0] = z_star + 4, z_star - 1, z_star - 0.5
+    kept = {}
+    for width in (1.0, 0.5):
+        estimator = ActionTestRelevance(3, width=width, hold=0.0)
+        estimator.statistic = lambda: statistic  # as if measured
+        estimator.count.fill_(1.0)
+        expected = torch.sigmoid((statistic - z_star) / width)
+        torch.testing.assert_close(estimator.significance(), expected)
+        kept[width] = relevant_pairs(estimator.relevance(), 0.01, 0.2)[:, 0]
+    assert ActionTestRelevance(3).width == 1.0
+    assert kept[1.0].tolist() == [True, True, True]
+    assert kept[0.5].tolist() == [True, False, True]
+
+
 def test_hold_keeps_an_established_influence_after_its_evidence_fades():
     """The supply edges are found, then the actions stop mattering (an exploration that has
     shrunk): without hold the significance fades and every stream falls back to every agent;
@@ -231,6 +251,7 @@ def test_the_state_survives_a_checkpoint():
         ({"min_action_variance": -1.0}, "min_action_variance"),
         ({"alpha": 0.0}, "alpha"),
         ({"hold": 1.5}, "hold"),
+        ({"width": 0.0}, "width"),
     ],
 )
 def test_bad_options_are_named(kwargs, message):

@@ -28,6 +28,7 @@ from torchrl_prd.training.schema import COMAAlgorithmConfig, PRDAlgorithmConfig
          "model.prd_critic.null_floor=0.5 must be in [0, 0.5)"),
         (["algorithm.relevance_threshold.relative=1.5"],
          "algorithm.relevance_threshold.relative=1.5 must lie in [0, 1]"),
+        (["algorithm.relevance.width=0"], "algorithm.relevance.width=0 must be > 0"),
         (["algorithm=coma", "algorithm.target_update_tau=null"],
          "algorithm.target_update_tau must be a number, got None"),
         (["algorithm=coma", "algorithm.minibatches=2"],

@@ -163,10 +163,11 @@ class RunningTest(RunningRelevance):
     without influence, kept as decayed running sums (β = ``smoothing``; a near-deterministic
     agent's rows frozen, their sums kept, while its action variance is below
     ``min_action_variance``); a subclass's :meth:`statistic` ``z_ij`` from them; the soft
-    significance ``s_ij = σ(z_ij − z*)``, ``z* = Φ^{-1}(1 − α / M²)`` (Bonferroni over the M²
-    pairs); and the relevance ``s_ij + 1 − max_k s_kj``, all ones before any evidence, so a
-    stream with an established influencer keeps the agents near significance and a stream
-    with none keeps every agent until one emerges.
+    significance ``s_ij = σ((z_ij − z*) / width)``, ``z* = Φ^{-1}(1 − α / M²)`` (Bonferroni
+    over the M² pairs); and the relevance ``s_ij + 1 − max_k s_kj``, all ones before any
+    evidence, so a stream with an established influencer keeps the agents near significance
+    (PRD's ρ = 0.2 keeps ``z_ij ≥ z* − 1.39 width``) and a stream with none keeps every agent
+    until one emerges.
 
     The evidence follows the current policy, and an influence's evidence can fade as the
     policy changes; when a stream's influencers have all faded below the gate's share, the
@@ -183,6 +184,7 @@ class RunningTest(RunningRelevance):
         min_action_variance (float): the freeze floor, ``≥ 0``.
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``.
         hold (float): the held significance's decay per batch, in ``[0, 1]``.
+        width (float): the soft significance's width in z, ``> 0``.
         evidence_shape (tuple): the trailing shape of ``u_ij`` past ``[M, M]``; ``None``: known
             at the first batch (the buffers are then sized by it, and by a checkpoint).
     """
@@ -195,6 +197,7 @@ class RunningTest(RunningRelevance):
         min_action_variance: float,
         alpha: float,
         hold: float = 0.0,
+        width: float = 1.0,
         evidence_shape: tuple[int, ...] | None = (),
     ):
         super().__init__(n_agents)
@@ -206,7 +209,10 @@ class RunningTest(RunningRelevance):
             raise ValueError(f"alpha must be in (0, 1), got {alpha}")
         if not 0 <= hold <= 1:
             raise ValueError(f"hold must be in [0, 1], got {hold}")
+        if not width > 0:
+            raise ValueError(f"width must be > 0, got {width}")
         self.hold = float(hold)
+        self.width = float(width)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
         self.alpha = float(alpha)
@@ -246,8 +252,9 @@ class RunningTest(RunningRelevance):
         raise NotImplementedError
 
     def significance(self) -> torch.Tensor:
-        """The soft significance ``s_ij = σ(z_ij − z*)`` ``[M, M]`` of the evidence so far."""
-        return torch.sigmoid(self.statistic() - self.critical_z)
+        """The soft significance ``s_ij = σ((z_ij − z*) / width)`` ``[M, M]`` of the evidence
+        so far."""
+        return torch.sigmoid((self.statistic() - self.critical_z) / self.width)
 
     def relevance(self) -> torch.Tensor:
         """``s_ij + 1 − max_k s_kj`` ``[M, M]`` (``s`` raised to the held significance with
@@ -340,7 +347,12 @@ class ActionTestRelevance(RunningTest):
 
     so a stream with an established influencer keeps the agents near significance (PRD's
     relative rule ρ reads ``s``), and a stream with none keeps every agent, Shared-AC's credit,
-    until one emerges: a missed influence costs bias, a kept null only variance.
+    until one emerges: a missed influence costs bias, a kept null only variance. The band
+    "near significance" is the soft significance's, ``s_ij = σ((z_ij − z*) / width)``: at
+    ρ = 0.2 it keeps ``z_ij ≥ z* − 1.39 width``. ``width = 0.5`` keeps paired agents' sets to
+    the partners (precision 0.94 against 0.87 over 5 seeds) and helps factory, but lost a
+    seed more to collapse on social dilemma (``docs/results.md``, "A narrower band below
+    significance"): the default stays 1.
 
     The sums are running over batches with decay ``smoothing`` (β: about ``1 / (1 − β)``
     batches of evidence; ``n_eff = (Σw)² / Σw²`` of the weights), so evidence accumulates
@@ -376,6 +388,7 @@ class ActionTestRelevance(RunningTest):
         hold (float): the held significance's decay per batch, in ``[0, 1]``
             (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 1: an influence
             once established stays (0: the current significance).
+        width (float): the soft significance's width in z, ``> 0``. Defaults to 1.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``
@@ -397,6 +410,7 @@ class ActionTestRelevance(RunningTest):
         min_action_variance: float = 0.05,
         alpha: float = 0.05,
         hold: float = 1.0,
+        width: float = 1.0,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
@@ -406,7 +420,7 @@ class ActionTestRelevance(RunningTest):
     ):
         # the sums of u_ij are [M, M, P]: P is known at the first batch
         super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
-                         alpha=alpha, hold=hold, evidence_shape=None)
+                         alpha=alpha, hold=hold, width=width, evidence_shape=None)
         self.state_conditioned = bool(state_conditioned)
         self.continuous_actions = bool(continuous_actions)
         self._set_keys(group, observation_key, action_key, probs_key, advantage_key, relevance_key)

@@ -66,6 +66,7 @@ RANGES = {
     "algorithm.relevance.min_action_variance": ("be >= 0", lambda v: v >= 0),
     "algorithm.relevance.alpha": ("be in (0, 1)", lambda v: 0 < v < 1),
     "algorithm.relevance.hold": _UNIT,
+    "algorithm.relevance.width": _POSITIVE,
     "algorithm.relevance.effect.fit_lr": _POSITIVE,
     "algorithm.relevance.effect.weight_decay": ("be >= 0", lambda v: v >= 0),
     "algorithm.target_update_tau": ("be in (0, 1]", lambda v: 0 < v <= 1),

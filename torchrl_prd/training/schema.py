@@ -105,6 +105,7 @@ class RelevanceConfig:
     min_action_variance: float = MISSING  # action_test, action_effect: rows below it frozen
     alpha: float = MISSING  # action_test, action_effect: the family-wise level over M² pairs
     hold: float = MISSING  # action_test, action_effect: the held significance's decay per batch
+    width: float = MISSING  # action_test: the soft significance's width in z
     effect: ActionEffectConfig = field(default_factory=ActionEffectConfig)  # action_effect
 
 
