@@ -1,6 +1,7 @@
 """Tasks from outside the package in the example: VMAS built-in scenarios, PettingZoo envs."""
 from __future__ import annotations
 
+import sys
 
 import pytest
 import torch
@@ -11,7 +12,25 @@ from torchrl_prd.envs import external_task_names, known_influence_graph, make_en
 from torchrl_prd.training import ConfigError, load_checkpoint, restore, validate_config
 from torchrl_prd.training.cli import register_external_tasks
 
-register_external_tasks()  # as the example does before Hydra composes
+register_external_tasks(pettingzoo=True)  # as the example does for +task=pettingzoo/<env>
+
+
+@pytest.mark.parametrize("argv, pettingzoo", [
+    ([], False),
+    (["+task=vmas/navigation", "seed=1"], False),
+    (["-m", "+task=pettingzoo/simple_spread,collision_v1"], True),
+    (["--help"], True),
+])
+def test_the_pettingzoo_envs_are_looked_up_only_for_a_command_that_needs_them(
+    monkeypatch, argv, pettingzoo
+):
+    import torchrl_prd.training.cli as cli
+
+    asked = []
+    monkeypatch.setattr(cli, "external_task_names", lambda pz: asked.append(pz) or [])
+    monkeypatch.setattr(sys, "argv", ["prd_ac.py", *argv])
+    cli.register_external_tasks()
+    assert asked == [pettingzoo]
 
 
 def train_and_restore(train, cfg, tmp_path) -> dict[str, float]:

@@ -70,11 +70,13 @@ def _pettingzoo_modules() -> dict[str, str]:
     return modules
 
 
-def external_task_names() -> list[str]:
-    """Every external task installed here: ``vmas/<scenario>`` and ``pettingzoo/<env>`` (each
-    env once, without its version suffix)."""
+def external_task_names(pettingzoo: bool = True) -> list[str]:
+    """Every external task installed here: ``vmas/<scenario>`` and, with ``pettingzoo``,
+    ``pettingzoo/<env>`` (each env once, without its version suffix; finding them imports
+    every installed family)."""
+    envs = sorted(_pettingzoo_modules()) if pettingzoo else []
     return [VMAS + name for name in _vmas_scenarios()] + [
-        PETTINGZOO + name for name in sorted(_pettingzoo_modules()) if not _versioned(name)
+        PETTINGZOO + name for name in envs if not _versioned(name)
     ]
 
 

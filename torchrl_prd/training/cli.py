@@ -31,7 +31,7 @@ from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBase
 
 from torchrl_prd.envs import external_task_names
 from torchrl_prd.envs.base import TaskArgumentError
-from torchrl_prd.envs.external import EXTERNAL_TASK_DEFAULTS
+from torchrl_prd.envs.external import EXTERNAL_TASK_DEFAULTS, PETTINGZOO
 from torchrl_prd.training.checkpoint import CheckpointError, RUN_CONFIG, run_dir_of
 from torchrl_prd.training.config import ConfigError, unknown_option
 from torchrl_prd.training.distributed import rank_overrides, world_size
@@ -74,12 +74,22 @@ def register_resolvers() -> None:
     OmegaConf.register_new_resolver("unless_resuming", unless_resuming, replace=True)
 
 
-def register_external_tasks() -> None:
+# Hydra's flags that list the config groups' choices
+_HELP_FLAGS = ("-h", "--help", "--hydra-help", "-i", "--info", "-sc", "--shell-completion")
+
+
+def register_external_tasks(pettingzoo: bool | None = None) -> None:
     """A ``task`` config for every external task (``task/vmas/<scenario>``,
     ``task/pettingzoo/<env>``) in Hydra's ConfigStore, with its defaults
-    (:data:`~torchrl_prd.envs.external.EXTERNAL_TASK_DEFAULTS`)."""
+    (:data:`~torchrl_prd.envs.external.EXTERNAL_TASK_DEFAULTS`).
+
+    The PettingZoo envs only with ``pettingzoo``, by default when the command line names one
+    (``pettingzoo/``) or asks for Hydra's help: finding them imports every installed family,
+    about half a second of start-up that other runs need not pay."""
+    if pettingzoo is None:
+        pettingzoo = any(PETTINGZOO in arg or arg in _HELP_FLAGS for arg in sys.argv[1:])
     store = ConfigStore.instance()
-    for task in external_task_names():
+    for task in external_task_names(pettingzoo):
         source, _, name = task.partition("/")
         node = {"name": task, **EXTERNAL_TASK_DEFAULTS[source + "/"](name)}
         store.store(group=f"task/{source}", name=name, node=node, package="task")
