@@ -27,7 +27,7 @@ Columns:
 * ``envs``, ``frames``: episodes and env-steps per batch (= per update); ``envs`` 1 is the
   research code's batch, one episode of ``max_steps`` per update, so ``ratio`` compares like
   with like (our update adds one critic-only step to the joint step;
-  ``optim.critic_minibatch_episodes=0`` drops it).
+  ``algorithm.critic_minibatch_episodes=0`` drops it).
 * ``prec``: ``optim.precision`` (bf16: the networks' forward passes under autocast).
 * ``collect``, ``update``, ``metrics``: seconds per iteration (``update``: ``run.update`` and
   the weight sync).

@@ -39,19 +39,20 @@ model:                    # the networks (make_actor, make_loss's critic)
   ppo_critic:
     num_cells: [128, 128] # MAPPO / IPPO's MultiAgentMLP critic
 
-algorithm:                # the loss and its value estimator: what every algorithm shares;
-  gamma: 0.99             # conf/algorithm/<name>.yaml adds its own keys (make_loss)
+algorithm:                # the loss, its value estimator and its update per batch: what every
+  gamma: 0.99             # algorithm shares; conf/algorithm/<name>.yaml adds keys (make_loss)
   critic_lambda: 0.8      # λ of the critic's TD(λ) targets
   entropy_coeff: 1.0e-3
   critic_coeff: 1.0
   epochs: 1               # optimisation passes over each collected batch
   minibatches: 1          # random minibatches of frames per pass (> 1: advantages fixed per batch)
+  critic_minibatch_episodes: 8  # then critic-only steps on minibatches of N episodes (0: none): 4
+                          # per batch; paper: 1 joint step per episode (docs/results.md)
 
-optim:                    # the per-batch update: ActorCriticUpdater (make_updater)
+optim:                    # the per-batch update's optimisers: ActorCriticUpdater (make_updater)
   actor_lr: 1.0e-3
   critic_lr: 1.0e-2
   max_grad_norm: 0.5
-  critic_minibatch_episodes: 2  # critic-only steps on minibatches of N episodes (0: none); paper: 1 step/episode
   precision: fp32         # fp32 | bf16: matrix products in bf16 under autocast (fp32 weights, losses, GAE)
 
 eval:

@@ -160,7 +160,7 @@ def test_a_stream_without_an_established_influencer_keeps_every_agent():
 
 def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
     """s_ij = σ((z_ij − z*) / width): next to an established influencer (z* + 4), a pair at
-    z* − 1 passes ρ = 0.2 (z ≥ z* − 1.39 width) at width 1 (the default) and not at 0.5; one
+    z* − 1 passes ρ = 0.2 (z ≥ z* − 1.39 width) at width 1 and not at 0.5 (the default); one
     at z* − 0.5 passes both."""
     z_star = ActionTestRelevance(3).critical_z
     statistic = torch.full((3, 3), -10.0)
@@ -173,7 +173,7 @@ def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
         expected = torch.sigmoid((statistic - z_star) / width)
         torch.testing.assert_close(estimator.significance(), expected)
         kept[width] = relevant_pairs(estimator.relevance(), 0.01, 0.2)[:, 0]
-    assert ActionTestRelevance(3).width == 1.0
+    assert ActionTestRelevance(3).width == 0.5
     assert kept[1.0].tolist() == [True, True, True]
     assert kept[0.5].tolist() == [True, False, True]
 

@@ -44,7 +44,7 @@ def test_update_flops_count_the_critic_only_steps_at_either_precision():
     data = next(iter(build(tiny_config()).collector))
     counts = {
         (precision, size): bench.update_flops(build(tiny_config(
-            f"optim.precision={precision}", f"optim.critic_minibatch_episodes={size}")), data)
+            f"optim.precision={precision}", f"algorithm.critic_minibatch_episodes={size}")), data)
         for precision in ("fp32", "bf16") for size in (0, 2)
     }
     # the same products run under autocast, so bf16 counts what fp32 counts

@@ -66,6 +66,35 @@ def test_the_critic_section_mirrors_the_critic_constructor():
             assert recipe[field.name] == parameters[field.name].default, field.name
 
 
+def test_the_optim_section_mirrors_the_updater_constructor():
+    """optim holds ActorCriticUpdater's keyword arguments at the library's defaults, so a loop
+    written from the README and the example update alike."""
+    import dataclasses
+    import inspect
+
+    from torchrl_prd import ActorCriticUpdater
+    from torchrl_prd.training.schema import OptimConfig
+
+    parameters = inspect.signature(ActorCriticUpdater).parameters
+    cfg = tiny_config()
+    for field in dataclasses.fields(OptimConfig):
+        assert cfg.optim[field.name] == parameters[field.name].default, field.name
+    # the algorithm's update schedule, at the updater's defaults too
+    for name in ("epochs", "minibatches", "critic_minibatch_episodes"):
+        assert cfg.algorithm[name] == parameters[name].default, name
+
+
+def test_the_attention_keeps_its_sixteen_critic_steps():
+    """4 critic-only steps per batch serve the action test and the baselines; the attention
+    loses with them (docs/results.md, "Four critic steps per batch"), so its algorithms keep
+    16, as does the learned effect, measured with 16 only."""
+    steps = {name: tiny_config(f"algorithm={name}").algorithm.critic_minibatch_episodes
+             for name in ("prd_ac", "shared_ac", "greedy_ac", "mappo", "prd_ac_attention",
+                          "prd_soft_ac", "prd_ac_effect")}
+    assert steps == {"prd_ac": 8, "shared_ac": 8, "greedy_ac": 8, "mappo": 8,
+                     "prd_ac_attention": 2, "prd_soft_ac": 2, "prd_ac_effect": 2}
+
+
 def test_the_relevance_section_mirrors_the_estimator_constructor():
     """algorithm.relevance (less its estimator's name) holds the estimators' keyword arguments
     at the library's defaults: ActionTestRelevance's, and ActionEffectRelevance's (its network

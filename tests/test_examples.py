@@ -70,6 +70,9 @@ def test_bad_config_stops_before_training_in_one_line(tmp_path):
     [
         (["bogus=1"], "unknown option bogus; valid: algorithm, checkpoint, collector, device"),
         (["+optim.actor_lrr=1"], "unknown option optim.actor_lrr; did you mean optim.actor_lr?"),
+        (["optim.critic_minibatch_episodes=2"],  # the option's place before it moved
+         "unknown option optim.critic_minibatch_episodes; did you mean "
+         "algorithm.critic_minibatch_episodes?"),
         (["algorithm=coma", "algorithm.relevance_threshold.episodes=10"],
          "algorithm.relevance_threshold.episodes is an option of the PRD family"),
         (["algorithm=ppo_but_wrong"],
@@ -103,8 +106,8 @@ def test_task_argument_errors_are_config_errors_in_one_line():
         ("algorithm.mode=prd_hard", "algorithm.mode='prd_hard' must be one of"),
         ("algorithm.gamma=1.5", "algorithm.gamma=1.5 must lie in [0, 1]"),
         ("optim.actor_lr=0", "optim.actor_lr=0 must be > 0"),
-        ("optim.critic_minibatch_episodes=-1",
-         "optim.critic_minibatch_episodes must be an integer >= 0"),
+        ("algorithm.critic_minibatch_episodes=-1",
+         "algorithm.critic_minibatch_episodes must be an integer >= 0"),
     ],
 )
 def test_config_validation(override, message):
@@ -117,7 +120,7 @@ def test_critic_minibatches_give_the_critic_its_own_steps(train, tmp_path, monke
     for size in (0, 1, 2):  # episodes per critic minibatch, of the 3 a batch holds
         (tmp_path / str(size)).mkdir()
         monkeypatch.chdir(tmp_path / str(size))
-        train(tiny_config(f"optim.critic_minibatch_episodes={size}"))
+        train(tiny_config(f"algorithm.critic_minibatch_episodes={size}"))
         state = load_checkpoint(tmp_path / str(size) / "checkpoints" / "last.pt")
         steps[size] = {
             optim: {int(s["step"]) for s in state[optim]["state"].values()}

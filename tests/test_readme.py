@@ -37,9 +37,9 @@ def test_the_snippet_runs_and_its_updater_trains_both_networks():
     ns = run_snippet(batches=2)
     loss, updater = ns["loss"], ns["updater"]
     assert set(ns["terms"].keys()) >= {"loss_objective", "loss_critic", "critic_loss_last"}
-    # 2 batches of 32 episodes: one actor step each, the critic 1 + 16 per batch
+    # 2 batches of 32 episodes: one actor step each, the critic 1 + 4 per batch
     assert {int(s["step"]) for s in updater.actor_optim.state.values()} == {2}
-    assert {int(s["step"]) for s in updater.critic_optim.state.values()} == {2 * 17}
+    assert {int(s["step"]) for s in updater.critic_optim.state.values()} == {2 * 5}
     assert updater.schedules[0].step_count == 64  # ε follows the episodes
     assert loss.relative_threshold == 0.2  # the recipe, not the paper's rule
 
@@ -48,11 +48,11 @@ def test_the_snippet_runs_and_its_updater_trains_both_networks():
 def test_the_snippet_as_printed_reaches_the_examples_relevant_sets():
     """As printed: paired agents M = 8, 120 batches of 32 episodes (3 840).
 
-    As printed, with the default ActionTestRelevance, it ended at precision 1.00, recall 1.00
-    and team reward 7.49 on these four batches. The example at this budget (5 seeds, one
-    thread, docs/results.md) ends at precision 0.84, 0.54, 0.99, 1.00, 1.00, recall 1.00 and
-    team reward 6.41 ± 0.16: the bars are the issue's precision 0.9, recall within 0.02 and
-    the reward within one std of the example's.
+    As printed, with the default ActionTestRelevance and 4 critic-only steps per batch, it
+    ended at precision 1.00, recall 1.00 and team reward 7.45 on these four batches. The
+    example at this budget (5 seeds, one thread, docs/results.md) ends at precision 1.00,
+    1.00, 0.95, 1.00, 1.00, recall 1.00 and team reward 6.38 ± 0.08: the bars are the issue's
+    precision 0.9, recall within 0.02 and the reward within one std of the example's.
     """
     ns = run_snippet()
     loss, env, actor, collector = ns["loss"], ns["env"], ns["actor"], ns["collector"]
@@ -66,4 +66,4 @@ def test_the_snippet_as_printed_reaches_the_examples_relevant_sets():
         [batch["next", "agents", "reward"].sum((-3, -2, -1)).mean() for batch in batches]
     ).mean().item()
     assert precision >= 0.9 and recall >= 0.98, (precision, recall)
-    assert reward >= 6.41 - 0.16, reward
+    assert reward >= 6.38 - 0.08, reward

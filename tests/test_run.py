@@ -69,7 +69,7 @@ def test_an_action_test_run_logs_its_evidence_beside_the_gates_relevance():
 
 @pytest.mark.parametrize("algorithm", ["coma", "coma_indiv"])  # their target critics
 def test_target_critic_moves_by_a_soft_update_after_each_update(algorithm):
-    cfg = tiny_config(f"algorithm={algorithm}", "optim.critic_minibatch_episodes=0")
+    cfg = tiny_config(f"algorithm={algorithm}", "algorithm.critic_minibatch_episodes=0")
     run = build(cfg)
     tau = cfg.algorithm.target_update_tau
     (data,) = collect(run, 1)
@@ -85,7 +85,7 @@ def test_target_critic_moves_by_a_soft_update_after_each_update(algorithm):
 
 def test_target_critic_follows_every_critic_step(monkeypatch):
     # one episode per critic minibatch: 3 critic-only steps after the joint one
-    run = build(tiny_config("algorithm=coma", "optim.critic_minibatch_episodes=1"))
+    run = build(tiny_config("algorithm=coma", "algorithm.critic_minibatch_episodes=1"))
     steps = []
     monkeypatch.setattr(run.updater.target_updater, "step", lambda: steps.append(1))
     for data in collect(run, 2):

@@ -45,9 +45,9 @@ def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, mo
     stream keeps its partner and the test ranks the partners above every other pair.
 
     With one thread, as the documented runs, seeds 0-4 ended at recall 1.00, influence and
-    evidence AUC 1.00 and precision 0.84, 0.54, 0.99, 1.00, 1.00 (docs/results.md, hold at
-    Fig. 2's scale): what precision loses is pairs the gate keeps, not the ranking. At two
-    threads seed 0's reductions round differently and its precision ended at 0.75.
+    evidence AUC 1.00 and precision 1.00, 1.00, 0.95, 1.00, 1.00 (docs/results.md, four
+    critic steps per batch; with width 1 and 16 critic steps, 0.84, 0.54, 0.99, 1.00, 1.00).
+    One thread pins the trajectory: at two threads the reductions round differently.
     """
     monkeypatch.chdir(tmp_path)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
@@ -56,7 +56,7 @@ def test_default_prd_ac_recovers_paired_agents_relevant_sets(train, tmp_path, mo
     assert final_mean(tmp_path, "train/relevance/recall") >= 0.95
     assert final_mean(tmp_path, "train/relevance/influence_auc") >= 0.95
     assert final_mean(tmp_path, "train/relevance/evidence_auc") >= 0.95
-    assert final_mean(tmp_path, "train/relevance/precision") >= 0.8
+    assert final_mean(tmp_path, "train/relevance/precision") >= 0.9
     assert final_mean(tmp_path, "train/value_out_of_range") < 0.05
 
 
@@ -82,11 +82,11 @@ def test_embedded_default_climbs_as_the_readme_says_and_holds(train, tmp_path, m
 def test_the_action_test_finds_factorys_supply_chain(train, tmp_path, monkeypatch):
     """3 840 episodes on factory (M = 9) with the default ActionTestRelevance: the evidence
     ranks every supplier of an assembler above every other pair, where the attention's AUC is
-    0.47-0.88. With one thread, as the documented runs, and hold = 1 (the
-    default), seed 0 ended at evidence AUC 1.00 and recall 1.00; seeds 0-4 at 0.66-1.00, two
-    of them losing part of the chain late as its evidence fades (docs/results.md, hold at
-    Fig. 2's scale; without hold 0.96-1.00). One thread pins the trajectory: at two, seed 0's
-    reductions round differently (without hold it then ended at AUC 0.90, recall 0.33)."""
+    0.47-0.88. With one thread, as the documented runs, and today's defaults, seed 0 ended at
+    evidence AUC 1.00 and recall 1.00; seeds 0-4 at 0.53-1.00, two of them losing part of
+    the chain late as its evidence fades (docs/results.md, four critic steps per batch). One
+    thread pins the trajectory: at two, seed 0's reductions round differently (with the
+    recipe of its day and without hold it then ended at AUC 0.90, recall 0.33)."""
     monkeypatch.chdir(tmp_path)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("prd_ac", overrides=["+task=factory", *CPU_SCALE])

@@ -25,8 +25,8 @@ relevance:               # the estimator of how much agent i's action matters to
   alpha: 0.05           # action_test, action_effect: family-wise level of the significance (M² pairs)
   hold: 1.0             # action_test, action_effect: the decay per batch of a found influence
                         # (1: it stays, measured better at M = 30; 0: the current evidence alone)
-  width: 1.0            # action_test: the soft significance σ((z − z*) / width)'s width in z
-                        # (0.5: paired agents' precision 0.94, not 0.87; see docs/results.md)
+  width: 0.5            # action_test: the soft significance σ((z − z*) / width)'s width in z
+                        # (0.5: paired agents' precision 0.99 against 0.87, see docs/results.md)
   effect:               # action_effect: the effect network and its fit
     hidden: 64
     fit_steps: 16       # Adam steps per batch

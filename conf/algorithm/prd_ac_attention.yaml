@@ -4,5 +4,7 @@ defaults:
   - prd_ac
   - _self_
 name: prd_ac_attention
+critic_minibatch_episodes: 2  # 16 critic-only steps per batch: the attention must leave uniform
+                        # (with 4, collision v2 and v3 and factory lose; docs/results.md)
 relevance:
   estimator: attention

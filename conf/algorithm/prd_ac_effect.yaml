@@ -4,5 +4,6 @@ defaults:
   - prd_ac
   - _self_
 name: prd_ac_effect
+critic_minibatch_episodes: 2  # 16 critic steps per batch, as its results were measured (not 4)
 relevance:
   estimator: action_effect

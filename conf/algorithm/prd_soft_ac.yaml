@@ -4,5 +4,6 @@ defaults:
   - _self_
 name: prd_soft_ac
 mode: prd_soft
+critic_minibatch_episodes: 2  # the attention's 16 critic steps per batch (prd_ac_attention)
 relevance:
   estimator: attention  # the soft gate was measured on the attention's weights

@@ -349,10 +349,10 @@ class ActionTestRelevance(RunningTest):
     relative rule ρ reads ``s``), and a stream with none keeps every agent, Shared-AC's credit,
     until one emerges: a missed influence costs bias, a kept null only variance. The band
     "near significance" is the soft significance's, ``s_ij = σ((z_ij − z*) / width)``: at
-    ρ = 0.2 it keeps ``z_ij ≥ z* − 1.39 width``. ``width = 0.5`` keeps paired agents' sets to
-    the partners (precision 0.94 against 0.87 over 5 seeds) and helps factory, but lost a
-    seed more to collapse on social dilemma (``docs/results.md``, "A narrower band below
-    significance"): the default stays 1.
+    ρ = 0.2 it keeps ``z_ij ≥ z* − 1.39 width``. The default ``width = 0.5`` keeps paired
+    agents' sets to the partners (precision 0.94 against 0.87 at width 1, 5 seeds; 0.99 with
+    the recipe's 4 critic steps per batch, ``docs/results.md``, "A narrower band below
+    significance").
 
     The sums are running over batches with decay ``smoothing`` (β: about ``1 / (1 − β)``
     batches of evidence; ``n_eff = (Σw)² / Σw²`` of the weights), so evidence accumulates
@@ -388,7 +388,7 @@ class ActionTestRelevance(RunningTest):
         hold (float): the held significance's decay per batch, in ``[0, 1]``
             (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 1: an influence
             once established stays (0: the current significance).
-        width (float): the soft significance's width in z, ``> 0``. Defaults to 1.
+        width (float): the soft significance's width in z, ``> 0``. Defaults to 0.5.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
             default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``
@@ -410,7 +410,7 @@ class ActionTestRelevance(RunningTest):
         min_action_variance: float = 0.05,
         alpha: float = 0.05,
         hold: float = 1.0,
-        width: float = 1.0,
+        width: float = 0.5,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,

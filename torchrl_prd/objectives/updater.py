@@ -5,7 +5,11 @@ one actor step per batch (its gradient averages the batch's episodes) but starve
 whose attention must leave uniform before PRD's relevant sets mean anything: on paired agents
 (M = 8, 120 batches of 32 episodes) one critic step per batch leaves the relevant sets at chance
 (precision 0.14 against 0.125), critic-only steps on minibatches of 2 episodes put 0.95-0.97
-of the attention on the partners (``docs/experiments.md``).
+of the attention on the partners (``docs/experiments.md``). The action test's relevance needs
+less of the critic: minibatches of 8 (4 steps per 32-episode batch, the default) give its
+PRD-AC a reward level within seed noise or better on all six tasks, in 0.7x the time; the
+attention loses with them on three tasks and keeps 2 (``docs/results.md``, "Four critic steps
+per batch").
 So the update of a batch is
 
 1. a joint step: one backward pass of ``loss_objective + loss_entropy + loss_critic`` (each
@@ -96,8 +100,10 @@ class ActorCriticUpdater:
             and 1e-2. Ignored for an optimiser given as ``actor_optim`` / ``critic_optim``.
         max_grad_norm (float): gradient-norm clip of every step. Defaults to 0.5 (paper).
         critic_minibatch_episodes (int): trajectories per critic-only step; ``0``: none.
-            Defaults to 2, the measured recipe. The data must be ``[trajectories, T]`` (a
-            collector's batch of a vectorised env is ``[num_envs, T]``).
+            Defaults to 8, the measured recipe (4 steps on a batch of 32 trajectories); use 2
+            with the attention's relevance (``PRDLoss(relevance_estimator="attention")``). The
+            data must be ``[trajectories, T]`` (a collector's batch of a vectorised env is
+            ``[num_envs, T]``).
         epochs (int): passes of the joint step over the batch. Defaults to 1.
         minibatches (int): random minibatches of frames per epoch (PPO). Defaults to 1.
         schedules (iterable of LinearSchedule): stepped by the episodes that ended in each
@@ -125,7 +131,7 @@ class ActorCriticUpdater:
         actor_lr: float = 1e-3,
         critic_lr: float = 1e-2,
         max_grad_norm: float = 0.5,
-        critic_minibatch_episodes: int = 2,
+        critic_minibatch_episodes: int = 8,
         epochs: int = 1,
         minibatches: int = 1,
         schedules: Iterable[LinearSchedule] = (),

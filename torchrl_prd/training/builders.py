@@ -230,7 +230,7 @@ def make_updater(
         actor_lr=cfg.optim.actor_lr,
         critic_lr=cfg.optim.critic_lr,
         max_grad_norm=cfg.optim.max_grad_norm,
-        critic_minibatch_episodes=cfg.optim.critic_minibatch_episodes,
+        critic_minibatch_episodes=cfg.algorithm.critic_minibatch_episodes,
         epochs=cfg.algorithm.epochs,
         minibatches=cfg.algorithm.minibatches,
         schedules=[] if threshold is None else [threshold],

@@ -47,7 +47,7 @@ AT_LEAST = {
     "task.n_agents": 1, "task.max_steps": 1, "collector.num_envs": 1,
     "collector.num_workers": 1, "collector.iterations": 1, "algorithm.epochs": 1,
     "algorithm.minibatches": 1, "algorithm.relevance_threshold.episodes": 0,
-    "optim.critic_minibatch_episodes": 0, "eval.interval": 0, "eval.episodes": 0,
+    "algorithm.critic_minibatch_episodes": 0, "eval.interval": 0, "eval.episodes": 0,
     "checkpoint.interval": 0, "algorithm.relevance.effect.hidden": 1,
     "algorithm.relevance.effect.fit_steps": 1, "algorithm.relevance.effect.minibatch_pairs": 1,
 }

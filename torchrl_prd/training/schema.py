@@ -78,6 +78,7 @@ class AlgorithmConfig:
     critic_coeff: float = MISSING  # the weight of the critic's loss
     epochs: int = MISSING  # optimisation passes over each batch
     minibatches: int = MISSING  # random minibatches of frames per epoch (> 1: fixed advantages)
+    critic_minibatch_episodes: int = MISSING  # episodes per critic-only step; 0: none
 
 
 @dataclass
@@ -158,7 +159,6 @@ class OptimConfig:
     actor_lr: float = MISSING  # Adam's learning rate for the actor
     critic_lr: float = MISSING  # Adam's learning rate for the critic
     max_grad_norm: float = MISSING  # the gradient clipping of both networks
-    critic_minibatch_episodes: int = MISSING  # episodes per critic-only step; 0: none
     precision: str = MISSING  # one of PRECISIONS (bf16: autocast on the forward passes)
 
 
