@@ -26,7 +26,7 @@ relevance:               # the estimator of how much agent i's action matters to
   hold: 1.0             # action_test, action_effect: the decay per batch of a found influence
                         # (1: it stays, measured better at M = 30; 0: the current evidence alone)
   width: 0.5            # action_test: the soft significance σ((z − z*) / width)'s width in z
-                        # (0.5: paired agents' precision 0.99 against 0.87, see docs/results.md)
+                        # (0.5 and 4 critic steps: paired agents' precision 0.99; 1 and 16: 0.87)
   effect:               # action_effect: the effect network and its fit
     hidden: 64
     fit_steps: 16       # Adam steps per batch
