@@ -85,7 +85,7 @@ def register_external_tasks(pettingzoo: bool | None = None) -> None:
 
     The PettingZoo envs only with ``pettingzoo``, by default when the command line names one
     (``pettingzoo/``) or asks for Hydra's help: finding them imports every installed family,
-    about half a second of start-up that other runs need not pay."""
+    0.34-0.38 s of start-up here that other runs need not pay."""
     if pettingzoo is None:
         pettingzoo = any(PETTINGZOO in arg or arg in _HELP_FLAGS for arg in sys.argv[1:])
     store = ConfigStore.instance()
