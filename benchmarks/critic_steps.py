@@ -1,10 +1,10 @@
 """The critic's own steps of one batch, as shipped against the earlier variants, side by side.
 
 At small M a batch's update was mostly the critic's own steps (16 then, 4 today;
-``iteration_profile.py``), and most of a step is per-call overhead. Each row builds the training example's run, collects
-three batches, and times ``ActorCriticUpdater.fit_critic`` (all critic-only steps of a batch)
-and the whole update, cycling over the batches, with the variants interleaved in rounds so
-that a drift of the machine hits them alike:
+``iteration_profile.py``), and most of a step is per-call overhead. Each row builds the
+training example's run, collects three batches, and times ``ActorCriticUpdater.fit_critic``
+(all critic-only steps of a batch) and the whole update, cycling over the batches, with the
+variants interleaved in rounds so that a drift of the machine hits them alike:
 
 - ``two calls, GAE, Adam``: the step before this change: the critic on the minibatch, then
   again on the states its TD(λ) targets bootstrap from, through the value estimator that also
