@@ -384,3 +384,18 @@ def test_defaults_are_the_recipe_and_paper_is_the_softmax_critic():
     torch.testing.assert_close(weight.sum(-2), torch.ones(2, 3, M))  # columns sum to 1
     assert (weight > 0).all()  # a softmax: no exact zeros
     assert PRDCritic.paper(M, OBS, A, hidden_dim=8).module.head[0].out_features == 8
+
+
+@pytest.mark.parametrize("bias", [True, False])
+def test_narrow_linear_matches_linear_with_its_gradients(bias):
+    # the critic's narrow layers (observations, actions) form their weight gradient as (xᵀ g)ᵀ
+    from torchrl_prd.modules.prd_critic import _narrow_linear
+
+    layer = torch.nn.Linear(5, 16, bias=bias).double()
+    x = torch.randn(3, 7, 5, dtype=torch.double, requires_grad=True)
+    torch.autograd.gradcheck(lambda x, w: _narrow_linear(x, layer), (x, layer.weight))
+    grad = torch.randn(3, 7, 16, dtype=torch.double)
+    ours = torch.autograd.grad(_narrow_linear(x, layer), [x, *layer.parameters()], grad)
+    theirs = torch.autograd.grad(layer(x), [x, *layer.parameters()], grad)
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b)

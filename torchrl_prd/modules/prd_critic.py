@@ -185,6 +185,11 @@ class PRDCriticNet(nn.Module):
     def continuous_actions(self) -> bool:
         return self.action_space.continuous
 
+    def embed(self, observation: torch.Tensor) -> torch.Tensor:
+        """``e_k`` ``[*B, M, d]``: :attr:`state_embed` of each agent's observation."""
+        linear, activation = self.state_embed
+        return activation(_narrow_linear(observation, linear))
+
     def attention(self, embedding: torch.Tensor) -> torch.Tensor:
         """``W[..., k, j] = w_kj``: softmax over k (dim -2) of ``q_j · κ_k / sqrt(d)``."""
         return self._attention(embedding)[0]
@@ -217,7 +222,7 @@ class PRDCriticNet(nn.Module):
 
     def attention_values(self, state_value: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``u_k = f([e_k, a_k])`` from ``value_state(e_k)`` and a (one-hot or soft) action."""
-        return self.value_activation(state_value + self.value_action(action))
+        return self.value_activation(state_value + _narrow_linear(action, self.value_action))
 
     def _pair_values(self, per_column, per_agent, weight, activation, last) -> torch.Tensor:
         """``V_ij = last(act(per_column_j + w_ij · per_agent_i)))`` ``[*B, M, M, 1]``, in chunks.
@@ -265,7 +270,7 @@ class PRDCriticNet(nn.Module):
                 f"{probs_name!r} must have shape {tuple(action.shape)} "
                 f"({self.action_space.policy_input_name} per agent), got {tuple(probs.shape)}"
             )
-        embedding = self.state_embed(observation)  # [*B, M, d]
+        embedding = self.embed(observation)  # [*B, M, d]
         weight, null_weight = self._attention(embedding)  # [*B, M(k), M(j)], [*B, 1, M(j)]
         state_value = self.value_state(embedding)
         u_act = self.attention_values(state_value, action)  # [*B, M, d]
@@ -343,6 +348,40 @@ def _null_margin(normalizer: str, floor: float) -> float | None:
     if normalizer == "entmax15":
         return 2 * (math.sqrt(1 - floor) - math.sqrt(floor))
     return 1 - 2 * floor  # sparsemax
+
+
+def _narrow_linear(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
+    """``layer(x)``, with the weight's gradient formed as ``(xᵀ g)ᵀ`` rather than ``gᵀ x``.
+
+    For an input a few features wide (observations, one-hot actions) over many rows, CPU BLAS
+    runs ``gᵀ x`` several times slower (``[128, 48 000] @ [48 000, 5]``: 23 ms against 7 ms,
+    2 cores), and the two are equal from about 32 features on. Under autocast it is
+    ``layer(x)`` as it is.
+    """
+    if torch.is_autocast_enabled(x.device.type):
+        return layer(x)
+    return _NarrowLinear.apply(x, layer.weight, layer.bias)
+
+
+class _NarrowLinear(torch.autograd.Function):
+    """``F.linear`` whose weight gradient is ``(xᵀ g)ᵀ`` (see :func:`_narrow_linear`)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return nn.functional.linear(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        rows = grad.reshape(-1, grad.shape[-1])
+        grad_x = grad @ weight if ctx.needs_input_grad[0] else None
+        grad_weight = (
+            (x.reshape(-1, x.shape[-1]).T @ rows).T if ctx.needs_input_grad[1] else None
+        )
+        grad_bias = rows.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias
 
 
 def _pair_head(per_column, per_agent, weight, activation, last_weight, last_bias):
@@ -471,7 +510,7 @@ class PRDCritic(TensorDictModule):
     def attention_weight(self, tensordict) -> torch.Tensor:
         """``w_ij`` ``[*B, M, M]`` from the observations alone (no values computed)."""
         observation = tensordict.get(self.in_keys[0])
-        return self.module.attention(self.module.state_embed(observation))
+        return self.module.attention(self.module.embed(observation))
 
     @property
     def n_agents(self) -> int:
