@@ -11,17 +11,13 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives.value.functional import (
-    generalized_advantage_estimate,
-    td_lambda_return_estimate,
     vec_generalized_advantage_estimate,
     vec_td_lambda_return_estimate,
 )
 
 # TorchRL's vectorised forms build a geometric series in γλ and fail when it underflows
-# (γλ < 1e-7, e.g. λ = 0); the loop forms compute the same quantity there.
+# (γλ < 1e-7, e.g. λ = 0); the scan computes the same quantity there.
 _MIN_VECTORISED_GAMMA_LAMBDA = 1e-7
-# on CPU the loop over time wins from about this many elements on (benchmarks/value_estimators.py)
-_LOOP_ON_CPU_FROM_ELEMENTS = 2**15
 
 
 __all__ = [
@@ -79,16 +75,33 @@ def expand_as_value(signal: torch.Tensor, value: torch.Tensor, name: str) -> tor
 
 
 def _vectorised(gamma: float, lmbda: float, value: torch.Tensor) -> bool:
-    """Whether to use TorchRL's vectorised form (a convolution over time) or its loop over time.
+    """Whether to use TorchRL's vectorised form (a convolution over time) or :func:`_reverse_scan`.
 
-    On CPU the loop is several times faster on large pairwise batches (T = 50,
-    ``[32, 50, 30, 30, 1]``: GAE 13 ms vs 57 ms, TD(λ) 9 ms vs 59 ms) and slower on small ones
-    (``[2, 50, 8, 8, 1]``: TD(λ) 1.5 ms vs 0.4 ms), see ``benchmarks/value_estimators.py``; on a
-    GPU the vectorised form saves T kernel launches.
+    On CPU the scan wins at every size measured (``benchmarks/value_estimators.py``): TorchRL's
+    own loop runs a dozen operators per step on strided slices of the time-last layout, the
+    scan one ``addcmul`` per step on contiguous time-major slices. On a GPU the vectorised form
+    saves T kernel launches.
     """
     if gamma * lmbda < _MIN_VECTORISED_GAMMA_LAMBDA:
         return False
-    return value.device.type != "cpu" or value.numel() < _LOOP_ON_CPU_FROM_ELEMENTS
+    return value.device.type != "cpu"
+
+
+def _reverse_scan(
+    base: torch.Tensor, coeff: torch.Tensor, time_dim: int, last: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``x_t = base_t + coeff_t · x_{t+1}`` backwards along ``time_dim``, from
+    ``x_T = last`` (zero if None); ``coeff`` broadcasts to ``base``. Returns ``base``'s layout.
+
+    GAE and the TD(λ) return are both this recurrence (:func:`gae`, :func:`td_lambda_return`).
+    """
+    base = base.movedim(time_dim, 0).contiguous()  # a copy: the output, written in place
+    coeff = coeff.movedim(time_dim, 0)
+    if last is not None:
+        base[-1].addcmul_(coeff[-1], last.movedim(time_dim, 0)[-1])
+    for t in range(base.shape[0] - 2, -1, -1):
+        base[t].addcmul_(coeff[t], base[t + 1])
+    return base.movedim(0, time_dim).contiguous()
 
 
 def gae(
@@ -106,18 +119,20 @@ def gae(
 
     ``reward``, ``done`` and ``terminated`` may be "shorter" than ``value`` (see
     :func:`expand_as_value`). Truncation (``done & ~terminated``) bootstraps from
-    ``next_value``; termination does not.
+    ``next_value``; termination does not. Equal to TorchRL's
+    ``generalized_advantage_estimate`` (tested).
     """
     reward = expand_as_value(reward, value, "reward")
     done = expand_as_value(done, value, "done")
     terminated = expand_as_value(terminated, value, "terminated")
-    fn = (
-        vec_generalized_advantage_estimate
-        if _vectorised(gamma, lmbda, value)
-        else generalized_advantage_estimate
-    )
-    advantage, _ = fn(gamma, lmbda, value, next_value, reward, done, terminated, time_dim=time_dim)
-    return advantage
+    if _vectorised(gamma, lmbda, value):
+        advantage, _ = vec_generalized_advantage_estimate(
+            gamma, lmbda, value, next_value, reward, done, terminated, time_dim=time_dim
+        )
+        return advantage
+    # A_t = δ_t + γλ (1 − d_t) A_{t+1},  δ_t = r_t + γ (1 − term_t) V(s_{t+1}) − V(s_t)
+    delta = torch.where(terminated, reward, reward + gamma * next_value) - value
+    return _reverse_scan(delta, (~done) * (gamma * lmbda), time_dim)
 
 
 def td_lambda_return(
@@ -130,16 +145,21 @@ def td_lambda_return(
     *,
     time_dim: int,
 ) -> torch.Tensor:
-    """TD(λ) return along ``time_dim`` bootstrapped from ``next_value`` (same rules as :func:`gae`)."""
+    """TD(λ) return along ``time_dim`` bootstrapped from ``next_value`` (same rules as
+    :func:`gae`). Equal to TorchRL's ``td_lambda_return_estimate`` (tested)."""
     reward = expand_as_value(reward, next_value, "reward")
     done = expand_as_value(done, next_value, "done")
     terminated = expand_as_value(terminated, next_value, "terminated")
-    fn = (
-        vec_td_lambda_return_estimate
-        if _vectorised(gamma, lmbda, next_value)
-        else td_lambda_return_estimate
-    )
-    return fn(gamma, lmbda, next_value, reward, done, terminated, time_dim=time_dim)
+    if _vectorised(gamma, lmbda, next_value):
+        return vec_td_lambda_return_estimate(
+            gamma, lmbda, next_value, reward, done, terminated, time_dim=time_dim
+        )
+    # G_t = r_t + γ [(1 − λ') V(s_{t+1}) + λ' G_{t+1}] within a trajectory, r_t + γ V(s_{t+1})
+    # at its end (V = 0 past a termination), and G_T = V(s_T) past the batch's last step
+    bootstrap = next_value.masked_fill(terminated, 0.0)
+    keep = (~done) * (gamma * lmbda)
+    base = reward + bootstrap * (gamma - keep)
+    return _reverse_scan(base, keep, time_dim, last=bootstrap)
 
 
 def shift_to_next(x: torch.Tensor, time_dim: int) -> torch.Tensor:
