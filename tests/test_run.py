@@ -67,6 +67,20 @@ def test_an_action_test_run_logs_its_evidence_beside_the_gates_relevance():
         build(tiny_config("algorithm=prd_ac_attention")).loss, data, graph)
 
 
+def test_a_running_estimate_is_scored_once_with_the_same_metrics(monkeypatch):
+    run = build(tiny_config())  # the action test: one [M, M] estimate expanded over frames
+    for data in collect(run, 2):
+        run.update(data)
+    M = data["agents", "observation"].shape[-2]
+    graph = torch.rand(M, M, generator=torch.Generator().manual_seed(0)) < 0.4
+    once = relevance_metrics(run.loss, data, graph)
+    expanded = run.loss.relevance(data)
+    assert expanded.stride()[:2] == (0, 0)
+    # the same relevance materialised on every frame: nothing to cut, the same numbers
+    monkeypatch.setattr(run.loss, "relevance", lambda td: expanded.clone())
+    assert relevance_metrics(run.loss, data, graph) == pytest.approx(once)
+
+
 @pytest.mark.parametrize("algorithm", ["coma", "coma_indiv"])  # their target critics
 def test_target_critic_moves_by_a_soft_update_after_each_update(algorithm):
     cfg = tiny_config(f"algorithm={algorithm}", "algorithm.critic_minibatch_episodes=0")

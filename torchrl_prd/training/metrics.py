@@ -71,6 +71,8 @@ def relevance_metrics(
     """
     with autocast(precision, data_device(data)):
         weight = loss.relevance(data)
+    if influence.ndim == 2:
+        weight = without_replicas(weight)
     relevant = relevant_pairs(weight, loss.relevance_threshold, loss.relative_threshold)
     precision, recall = relevant_set_precision_recall(relevant, influence)
     metrics = {
@@ -88,6 +90,18 @@ def relevance_metrics(
         {f"train/relevance/{name}": v for name, v in recovery.items() if not math.isnan(v)}
     )
     return metrics
+
+
+def without_replicas(relevance: torch.Tensor) -> torch.Tensor:
+    """``relevance`` ``[*B, M, M]`` with each batch dim it is expanded over cut to size 1.
+
+    A running estimate (:class:`~torchrl_prd.modules.relevance.RunningRelevance`) is one
+    ``[M, M]`` expanded over every frame; against a fixed influence graph, pooled precision,
+    recall, means and the AUC are the same on one copy (replicas scale every count alike), and
+    at paired agents M = 30 scoring the 1 600 copies cost 60 ms per iteration.
+    """
+    return relevance[tuple(slice(0, 1) if stride == 0 else slice(None)
+                           for stride in relevance.stride()[:-2])]
 
 
 @torch.no_grad()
