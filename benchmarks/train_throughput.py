@@ -9,9 +9,9 @@ iteration of the script runs: the collector's batch of whole episodes, one
 :class:`~torchrl_prd.ActorCriticUpdater` step (the joint actor-critic step and the critic-only
 minibatch steps), the ε schedule, the policy-weight sync, and the per-iteration metrics (episode rewards
 and, for PRD, the relevant-set precision/recall, which costs one more critic pass). Every row
-runs once per ``--precisions`` entry, the runs interleaved iteration by iteration (iteration i
-of each precision before iteration i + 1 of any), so that drift in the machine's load hits
-both alike. The rate is frames / wall time over ``--iterations`` iterations after one warm-up
+runs once per ``--algorithms`` and ``--precisions`` entry, the runs interleaved iteration by
+iteration (iteration i of each before iteration i + 1 of any), so that drift in the machine's
+load hits all alike. The rate is frames / wall time over ``--iterations`` iterations after one warm-up
 iteration (``--research-iterations`` for the 1-env rows, whose iterations are short).
 
 Before the rows, the run measures the machine's matmul peak, fp32 and bf16 (the best of
@@ -34,7 +34,8 @@ Columns:
 * ``env-steps/s``: frames / total time; ``bf16 x``: bf16's env-steps/s over fp32's, and
   ``upd x`` fp32's update seconds over bf16's (on the bf16 line).
 * ``GFLOP``: one update's counted FLOPs; ``GFLOP/s``: them over the mean ``update`` seconds;
-  ``%peak``: that as a fraction of the measured bf16 matmul peak, with the issue's verdict at
+  ``%peak``: that as a fraction of the measured bf16 matmul peak (the fp32 peak when
+  ``--precisions`` leaves bf16 out, and its peak is not measured), with the issue's verdict at
   M = 30 (:data:`PEAK_TARGET`).
 * ``paper``, ``ratio``, ``target``: the reference tasks' rate of the paper's code on the same
   kind of 2-core CPU machine (issue 5: 43 env-steps/s on paired agents M = 30, 447 on
@@ -234,7 +235,7 @@ class TimedRun:
         return {"steps_per_s": sum(self.frames[1:]) / total, **per_iter}
 
 
-def measure(cfgs: dict[str, DictConfig], *, profile: bool) -> dict[str, dict[str, float]]:
+def measure(cfgs: dict, *, profile: bool) -> dict:
     """Each config's :meth:`TimedRun.timings` and ``update_flops`` (on its last batch), keyed as
     ``cfgs``; the configs' iterations interleaved."""
     runs = {key: TimedRun(cfg) for key, cfg in cfgs.items()}
@@ -305,7 +306,8 @@ def speed_ups(results: dict[str, dict[str, float]]) -> tuple[str, str]:
 
 
 def peak_column(n_agents: int, flops_per_s: float, bf16_peak: float) -> str:
-    """The update's fraction of the bf16 peak, with the issue's verdict at its M."""
+    """The update's fraction of the bf16 peak (fp32's when bf16 is not measured), with the
+    issue's verdict at its M."""
     fraction = flops_per_s / bf16_peak
     target_m, target = PEAK_TARGET
     verdict = ("ok" if fraction >= target else "MISSED") if n_agents == target_m else ""
@@ -348,9 +350,11 @@ def main() -> None:
     rows = [parse_row(row, args.num_envs)
             for row in args.rows + (OTHER_TASK_ROWS if args.all_tasks else [])]
 
+    # only the precisions asked for: without native bf16 (e.g. AMD Zen 3) its peak takes minutes
     peaks = {name: matmul_peak(dtype) for name, dtype in
-             [("fp32", torch.float32), ("bf16", torch.bfloat16)]}
-    bf16_peak = peaks["bf16"][0]
+             [("fp32", torch.float32), ("bf16", torch.bfloat16)] if name in args.precisions}
+    peak_name = "bf16" if "bf16" in peaks else "fp32"
+    bf16_peak = peaks[peak_name][0]
     print(f"torch {torch.__version__}, cpu, {torch.get_num_threads()} thread(s), "
           f"{args.iterations - 1} timed iteration(s) per row "
           f"({args.research_iterations - 1} for 1-env rows) after 1 warm-up")
@@ -364,13 +368,16 @@ def main() -> None:
     print(header + "\n" + "-" * len(header))
     for row in rows:
         iterations = args.research_iterations if row.num_envs == 1 else args.iterations
+        # every algorithm and precision of a row in one measurement, iterations interleaved
+        cfgs = {(algorithm, precision): compose_config(row, algorithm, precision, iterations,
+                                                       args.overrides)
+                for algorithm in args.algorithms for precision in args.precisions}
+        measured = measure(cfgs, profile=args.profile)
         for algorithm in args.algorithms:
-            cfgs = {precision: compose_config(row, algorithm, precision, iterations,
-                                              args.overrides) for precision in args.precisions}
-            results = measure(cfgs, profile=args.profile)
+            results = {precision: measured[algorithm, precision] for precision in args.precisions}
             speed_up = speed_ups(results)
             for precision, result in results.items():
-                cfg = cfgs[precision]
+                cfg = cfgs[algorithm, precision]
                 n_agents = cfg.task.n_agents
                 flops_per_s = result["update_flops"] / result["update"]
                 gains = speed_up if precision == "bf16" else ("-", "-")
@@ -384,7 +391,7 @@ def main() -> None:
                       flush=True)
     print("collect/update/metrics: seconds per iteration; env-steps/s = frames / total time; "
           "envs 1 = the research code's batch (one episode per update); %peak: the update's "
-          "GFLOP/s over the bf16 matmul peak above")
+          f"GFLOP/s over the {peak_name} matmul peak above")
 
 
 if __name__ == "__main__":
