@@ -4,7 +4,9 @@ Every loss and estimator of this package reads rollouts ``[*B, T]`` through thes
 value functionals accept ``[*B, T, *F]`` tensors but need identical shapes and an
 explicit ``time_dim`` (the default ``-2`` silently picks a feature axis on ``[B, T, M, M, 1]``).
 These wrappers own that bookkeeping once: they take the root batch's time dimension, expand
-``done``/``terminated`` and rewards to the value's shape, and refuse any other broadcast.
+``done``/``terminated`` and rewards to the value's shape, and refuse any other broadcast. On
+CPU, GAE and TD(λ) run as one reverse scan (:func:`_reverse_scan`), equal to TorchRL's loops
+and several times faster on PRD's pairwise layout; elsewhere, TorchRL's vectorised forms.
 """
 from __future__ import annotations
 
