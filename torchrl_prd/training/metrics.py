@@ -72,7 +72,7 @@ def relevance_metrics(
     with autocast(precision, data_device(data)):
         weight = loss.relevance(data)
     if influence.ndim == 2:
-        weight = without_replicas(weight)
+        weight = _without_replicas(weight)
     relevant = relevant_pairs(weight, loss.relevance_threshold, loss.relative_threshold)
     precision, recall = relevant_set_precision_recall(relevant, influence)
     metrics = {
@@ -92,7 +92,7 @@ def relevance_metrics(
     return metrics
 
 
-def without_replicas(relevance: torch.Tensor) -> torch.Tensor:
+def _without_replicas(relevance: torch.Tensor) -> torch.Tensor:
     """``relevance`` ``[*B, M, M]`` with each batch dim it is expanded over cut to size 1.
 
     A running estimate (:class:`~torchrl_prd.modules.relevance.RunningRelevance`) is one
