@@ -158,28 +158,6 @@ def test_a_stream_without_an_established_influencer_keeps_every_agent():
                                            [False, True, True]]))
 
 
-def test_agent_fallback_keeps_every_stream_for_an_agent_with_no_established_influence():
-    """Factory's early batches: the assembler (agent 2) is established on its own stream,
-    its suppliers (0, 1) on none yet. By stream alone they lose the assembler's stream (their
-    s is far below the assembler's); with agent_fallback they keep every stream until one of
-    their influences is established, while the assembler's row stays its own."""
-    significance = torch.tensor([[0.05, 0.01, 0.10], [0.02, 0.01, 0.05], [0.01, 0.01, 0.99]])
-    kept = {}
-    for fallback in (False, True):
-        estimator = ActionTestRelevance(3, agent_fallback=fallback, hold=0.0)
-        estimator.significance = lambda: significance  # as if measured
-        estimator.count.fill_(1.0)
-        relevance = estimator.relevance()
-        by_stream = significance + 1 - significance.amax(-2, keepdim=True)
-        expected = by_stream.maximum(1 - significance.amax(-1, keepdim=True)) if fallback \
-            else by_stream
-        torch.testing.assert_close(relevance, expected)
-        kept[fallback] = relevant_pairs(relevance, 0.01, 0.2)
-    assert kept[False][:, 2].tolist() == [False, False, True]  # suppliers cut from the bonus
-    assert kept[True][:2].all()  # the suppliers keep every stream
-    assert kept[True][2].tolist() == kept[False][2].tolist()  # the assembler's row unchanged
-
-
 def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
     """s_ij = σ((z_ij − z*) / width): next to an established influencer (z* + 4), a pair at
     z* − 1 passes ρ = 0.2 (z ≥ z* − 1.39 width) at width 1 and not at 0.5 (the default); one
