@@ -26,14 +26,13 @@ Usage::
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
 import tempfile
 import time
 
 import torch
-from example_config import example_config
+from example_config import example_config, parse_rows, row_arguments
 from torch.profiler import profile, ProfilerActivity, record_function
 
 import torchrl_prd.objectives.updater as updater_module
@@ -147,14 +146,9 @@ def profile_row(task: str, n_agents: int, iterations: int, extra: list[str]) -> 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rows", nargs="+", default=DEFAULT_ROWS, help="task:M")
+    parser = row_arguments(__doc__.split("\n")[0], DEFAULT_ROWS, "for every row")
     parser.add_argument("--iterations", type=int, default=8)
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("overrides", nargs="*", help="Hydra overrides for every row, after --")
-    args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    args = parse_rows(parser)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), "
           f"{args.iterations} profiled iterations per row after 1 warm-up")
     for row in args.rows:

@@ -15,11 +15,10 @@ there).
 """
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
-from example_config import example_config
+from example_config import example_config, parse_rows, row_arguments
 
 from torchrl_prd.training import build, start_batch
 
@@ -48,14 +47,9 @@ def forward_backward(loss, data) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rows", nargs="+", default=DEFAULT_ROWS, help="task:M")
+    parser = row_arguments(__doc__.split("\n")[0], DEFAULT_ROWS, "for both runs")
     parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("overrides", nargs="*", help="Hydra overrides for both runs, after --")
-    args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    args = parse_rows(parser)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), fwd+bwd, best of "
           f"{args.repeats} alternating rounds")
     header = (f"{'task':<15} {'M':>3} {'frames':>6} {'PRDLoss':>9} {'ClipPPO':>9} {'ratio':>6} "
