@@ -11,8 +11,8 @@ minibatch steps), the ε schedule, the policy-weight sync, and the per-iteration
 and, for PRD, the relevant-set precision/recall, which costs one more critic pass). Every row
 runs once per ``--algorithms`` and ``--precisions`` entry, the runs interleaved iteration by
 iteration (iteration i of each before iteration i + 1 of any), so that drift in the machine's
-load hits all alike. The rate is frames / wall time over ``--iterations`` iterations after one warm-up
-iteration (``--research-iterations`` for the 1-env rows, whose iterations are short).
+load hits all alike. The rate is frames / wall time over ``--iterations`` iterations after one
+warm-up iteration (``--research-iterations`` for the 1-env rows, whose iterations are short).
 
 Before the rows, the run measures the machine's matmul peak, fp32 and bf16 (the best of
 :data:`PEAK_REPEATS` products of each of :data:`PEAK_SHAPES`: the issue's
@@ -305,10 +305,10 @@ def speed_ups(results: dict[str, dict[str, float]]) -> tuple[str, str]:
             f"{fp32['update'] / bf16['update']:.2f}x")
 
 
-def peak_column(n_agents: int, flops_per_s: float, bf16_peak: float) -> str:
-    """The update's fraction of the bf16 peak (fp32's when bf16 is not measured), with the
-    issue's verdict at its M."""
-    fraction = flops_per_s / bf16_peak
+def peak_column(n_agents: int, flops_per_s: float, peak: float) -> str:
+    """The update's fraction of ``peak`` (bf16's, or fp32's when bf16 is not measured), with
+    the issue's verdict at its M."""
+    fraction = flops_per_s / peak
     target_m, target = PEAK_TARGET
     verdict = ("ok" if fraction >= target else "MISSED") if n_agents == target_m else ""
     return f"{fraction:>6.1%} {verdict:<6}"
@@ -354,7 +354,7 @@ def main() -> None:
     peaks = {name: matmul_peak(dtype) for name, dtype in
              [("fp32", torch.float32), ("bf16", torch.bfloat16)] if name in args.precisions}
     peak_name = "bf16" if "bf16" in peaks else "fp32"
-    bf16_peak = peaks[peak_name][0]
+    peak = peaks[peak_name][0]
     print(f"torch {torch.__version__}, cpu, {torch.get_num_threads()} thread(s), "
           f"{args.iterations - 1} timed iteration(s) per row "
           f"({args.research_iterations - 1} for 1-env rows) after 1 warm-up")
@@ -386,7 +386,7 @@ def main() -> None:
                       f"{result['update']:>7.2f}s {result['metrics']:>7.2f}s "
                       f"{result['steps_per_s']:>11.0f} {gains[0]:>6} {gains[1]:>6} "
                       f"{result['update_flops'] / 1e9:>7.1f} {flops_per_s / 1e9:>7.0f} "
-                      f"{peak_column(n_agents, flops_per_s, bf16_peak)} "
+                      f"{peak_column(n_agents, flops_per_s, peak)} "
                       f"{verdict_columns(row.task, n_agents, result['steps_per_s'])}",
                       flush=True)
     print("collect/update/metrics: seconds per iteration; env-steps/s = frames / total time; "

@@ -96,8 +96,10 @@ def _reverse_scan(
     ``x_T = last`` (zero if None); ``coeff`` broadcasts to ``base``. Returns ``base``'s layout.
 
     GAE and the TD(λ) return are both this recurrence (:func:`gae`, :func:`td_lambda_return`).
+    ``base`` is the callers' own temporary: already time-major and contiguous, it is written in
+    place.
     """
-    base = base.movedim(time_dim, 0).contiguous()  # a copy: the output, written in place
+    base = base.movedim(time_dim, 0).contiguous()  # the output, written step by step
     coeff = coeff.movedim(time_dim, 0)
     if last is not None:
         base[-1].addcmul_(coeff[-1], last.movedim(time_dim, 0)[-1])
