@@ -158,6 +158,36 @@ def test_a_stream_without_an_established_influencer_keeps_every_agent():
                                            [False, True, True]]))
 
 
+def test_a_stream_whose_reward_never_varied_is_relevant_to_no_agent():
+    """Factory's suppliers pay a constant cost: no action moved that stream, so its column is
+    0 (not every agent's, the fallback), until a batch in which it varies; ``None`` rewards
+    (an update that does not know them) take every stream to vary."""
+    g = torch.Generator().manual_seed(3)
+    estimator = ActionTestRelevance(3)
+    observation, action, probs, advantage = toy_batch(generator=g, effect=1.0)
+    reward = torch.randn(*action.shape, 1, generator=g)
+    reward[..., 1, :] = -0.01  # stream 1 constant
+    estimator.update(observation, action, probs, advantage, reward)
+    relevance = estimator.relevance()
+    assert torch.equal(estimator.movable, torch.tensor([True, False, True]))
+    assert (relevance[:, 1] == 0).all() and (relevance[:, [0, 2]].amax(0) > 0.9).all()
+    assert not relevant_pairs(relevance, 0.0, 0.2)[:, 1].any()  # kept by no agent, even at ε=0
+    # a later batch where stream 1 varies brings it back; one where stream 0 is constant
+    # does not drop stream 0, which has varied before
+    reward = torch.randn(*action.shape, 1, generator=g)
+    reward[..., 0, :] = 0.0
+    estimator.update(observation, action, probs, advantage, reward)
+    assert estimator.movable.all()
+    fresh = ActionTestRelevance(3)
+    fresh.update(observation, action, probs, advantage)  # no rewards: every stream varies
+    assert fresh.movable.all()
+    restored = ActionTestRelevance(3)
+    restored.load_state_dict(estimator.state_dict())
+    assert torch.equal(restored.movable, estimator.movable)
+    with pytest.raises(ValueError, match=r"must be the rewards \[\*B, 3, 1\]"):
+        estimator.update(observation, action, probs, advantage, reward[..., 0])
+
+
 def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
     """s_ij = σ((z_ij − z*) / width): next to an established influencer (z* + 4), a pair at
     z* − 1 passes ρ = 0.2 (z ≥ z* − 1.39 width) at width 1 and not at 0.5 (the default); one
@@ -280,6 +310,25 @@ def test_in_the_loss_it_learns_once_per_joint_step_and_reading_it_does_not_updat
     expected = relevant_pairs(estimator.relevance(), loss.relevance_threshold,
                               loss.relative_threshold)
     assert torch.equal(loss.relevant_set(td), expected.expand(4, 6, M, M))
+
+
+def test_in_the_loss_it_reads_the_rewards_so_a_constant_stream_is_nobodys():
+    """PRDLoss feeds the test the batch's rewards next to the advantage: a stream that pays
+    the same every step leaves every agent's set, through the loss's gate too."""
+    torch.manual_seed(0)
+    M, OBS = 3, 4
+    estimator = ActionTestRelevance(M)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8),
+                   relevance_estimator=estimator)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
+    assert estimator.in_keys[3:] == [("agents", "pairwise_advantage"),
+                                     ("next", "agents", "reward")]
+    td = make_batch((4, 6), M, OBS, A)
+    td["next", "agents", "reward"][..., 2, :] = 0.5
+    loss(td)
+    assert torch.equal(estimator.movable, torch.tensor([True, True, False]))
+    assert not loss.relevant_set(td, threshold=0.0)[..., 2].any()
+    assert loss.relevant_set(td, threshold=0.0)[..., :2].all()  # no evidence yet: all kept
 
 
 def test_a_precomputed_advantage_is_folded_in_once_not_per_minibatch():

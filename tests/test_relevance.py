@@ -165,7 +165,8 @@ def test_a_named_estimator_follows_the_loss_keys():
     tested = PRDLoss(make_actor(PerAgentLogits(M, A), group=group), critic, group=group)
     tested.set_keys(advantage=(group, "adv"), relevance=(group, "r"))
     assert tested.relevance_estimator.in_keys == [
-        (group, "observation"), (group, "action"), (group, "probs"), (group, "adv")
+        (group, "observation"), (group, "action"), (group, "probs"), (group, "adv"),
+        ("next", group, "reward"),
     ]
     out = tested.compute_advantage(td)
     assert out[group, "r"].shape == (2, 5, M, M) and tested.relevance_estimator.count.all()

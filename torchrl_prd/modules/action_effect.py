@@ -102,10 +102,10 @@ class ActionEffectRelevance(RunningTest):
             (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 1: an influence
             once established stays (0: the current significance).
         group (str): the agents' group key. Defaults to ``"agents"``.
-        observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
-            default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``,
-            ``(group, "pairwise_advantage")`` (``Â_ij`` ``[*B, M, M, 1]``) and
-            ``(group, "relevance")``.
+        observation_key, action_key, probs_key, advantage_key, reward_key, relevance_key
+            (NestedKey): default to ``(group, "observation")``, ``(group, "action")``,
+            ``(group, "probs")``, ``(group, "pairwise_advantage")`` (``Â_ij``
+            ``[*B, M, M, 1]``), ``("next", group, "reward")`` and ``(group, "relevance")``.
 
     Examples:
         >>> estimator = ActionEffectRelevance(n_agents, obs_dim, n_actions)
@@ -133,6 +133,7 @@ class ActionEffectRelevance(RunningTest):
         action_key: NestedKey | None = None,
         probs_key: NestedKey | None = None,
         advantage_key: NestedKey | None = None,
+        reward_key: NestedKey | None = None,
         relevance_key: NestedKey | None = None,
     ):
         super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
@@ -150,7 +151,8 @@ class ActionEffectRelevance(RunningTest):
         self.continuous_actions = bool(continuous_actions)
         self.fit_steps = int(fit_steps)
         self.minibatch_frames = max(1, int(minibatch_pairs) // n_agents**2)
-        self._set_keys(group, observation_key, action_key, probs_key, advantage_key, relevance_key)
+        self._set_keys(group, observation_key, action_key, probs_key, advantage_key, reward_key,
+                       relevance_key)
 
         def features():
             return nn.Sequential(
@@ -222,9 +224,11 @@ class ActionEffectRelevance(RunningTest):
         action: torch.Tensor,
         probs: torch.Tensor,
         advantage: torch.Tensor,
+        reward: torch.Tensor | None = None,
     ) -> None:
         """Fit the network to one batch: ``observation`` ``[*B, M, obs]``, ``action`` as the
-        data holds it, ``probs`` ``[*B, M, A]``, ``advantage`` ``[*B, M, M, 1]``."""
+        data holds it, ``probs`` ``[*B, M, A]``, ``advantage`` ``[*B, M, M, 1]``, ``reward``
+        ``[*B, M, 1]`` (``None``: every stream varies)."""
         batch_shape, n_agents = probs.shape[:-2], self.n_agents
         if advantage.shape != batch_shape + (n_agents, n_agents, 1):
             raise ValueError(
@@ -240,6 +244,7 @@ class ActionEffectRelevance(RunningTest):
             observation = observation.reshape(-1, n_agents, observation.shape[-1]).float()
             centred = (onehot - probs).reshape(-1, n_agents, probs.shape[-1]).float()
             advantage = advantage.reshape(-1, n_agents, n_agents).float()
+            self._note_rewards(reward)
             if self.batches > 0:  # a fitted network: test it on this batch, which it has not seen
                 self._test(observation, centred, advantage, samples)
             self._update_statistics(observation, advantage)

@@ -178,6 +178,11 @@ class RunningTest(RunningRelevance):
     over the pairs and batches, so that looking once a batch holds no null pair with
     probability about ``1 − α`` or more (a union bound).
 
+    A stream whose reward has not varied in any batch so far (factory's suppliers pay a
+    constant time cost) is one no action has moved: it is relevant to no agent, where the
+    fallback would give it to every agent. An ``update`` given no rewards takes every stream
+    to vary.
+
     Args:
         n_agents (int): M.
         smoothing (float): β in ``[0, 1)``.
@@ -224,6 +229,9 @@ class RunningTest(RunningRelevance):
         shape = (0,) if evidence_shape is None else (n_agents, n_agents, *evidence_shape)
         self.register_buffer("sum", torch.zeros(shape))
         self.register_buffer("sum_sq", torch.zeros(shape))
+        # per stream j: whether its reward has varied in a batch so far (all, before any)
+        self.register_buffer("movable", torch.ones(n_agents, dtype=torch.bool))
+        self.register_buffer("rewards_seen", torch.zeros((), dtype=torch.bool))
         if self.hold > 0:  # the held significance h_ij after the last batch, and the batches
             self.register_buffer("held", torch.zeros(n_agents, n_agents))
             self.register_buffer("looks", torch.zeros(()))
@@ -236,14 +244,16 @@ class RunningTest(RunningRelevance):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _set_keys(self, group, observation_key, action_key, probs_key, advantage_key,
-                  relevance_key) -> None:
-        """What a test reads, the batch's observations, actions, policy (``probs``) and
-        pairwise advantage ``[*B, M, M, 1]``, and where it writes the relevance."""
+                  reward_key, relevance_key) -> None:
+        """What a test reads, the batch's observations, actions, policy (``probs``),
+        pairwise advantage ``[*B, M, M, 1]`` and rewards ``[*B, M, 1]``, and where it writes
+        the relevance."""
         self.in_keys = [
             observation_key or (group, "observation"),
             action_key or (group, "action"),
             probs_key or (group, "probs"),
             advantage_key or (group, "pairwise_advantage"),
+            reward_key or ("next", group, "reward"),
         ]
         self.out_keys = [relevance_key or (group, "relevance")]
 
@@ -258,13 +268,32 @@ class RunningTest(RunningRelevance):
 
     def relevance(self) -> torch.Tensor:
         """``s_ij + 1 − max_k s_kj`` ``[M, M]`` (``s`` raised to the held significance with
-        ``hold``); all ones before any evidence."""
+        ``hold``), 0 in the columns of the streams that have not varied; all ones before any
+        evidence."""
         if not self.count.any():
             return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
         significance = self.significance()
         if self.hold > 0:
             significance = torch.maximum(significance, self.held)
-        return significance + 1 - significance.amax(-2, keepdim=True)
+        return (significance + 1 - significance.amax(-2, keepdim=True)) * self.movable
+
+    def _note_rewards(self, reward: torch.Tensor | None) -> None:
+        """Mark the streams whose reward ``[*B, M, 1]`` varies over every rank's batch (std
+        above 1e-6 of the rewards' rms); ``None``: every stream."""
+        if reward is None:
+            self.movable.fill_(True)
+            return
+        if reward.shape[-2:] != (self.n_agents, 1):
+            raise ValueError(
+                f"{self.in_keys[4]!r} must be the rewards [*B, {self.n_agents}, 1], "
+                f"got {tuple(reward.shape)}"
+            )
+        frames = reward.detach().reshape(-1, self.n_agents).double()
+        mean = self._mean(frames)
+        rms = self._mean(frames.pow(2)).mean().sqrt()
+        varies = self._std(frames, mean) > 1e-6 * rms
+        self.movable.copy_(varies | (self.movable & self.rewards_seen))
+        self.rewards_seen.fill_(True)
 
     def _active(self, centred: torch.Tensor) -> torch.Tensor:
         """Whether each agent's action variance ``E Σ_a c_ia²`` over the samples ``[N, M, A]``
@@ -347,7 +376,8 @@ class ActionTestRelevance(RunningTest):
 
     so a stream with an established influencer keeps the agents near significance (PRD's
     relative rule ρ reads ``s``), and a stream with none keeps every agent, Shared-AC's credit,
-    until one emerges: a missed influence costs bias, a kept null only variance. The band
+    until one emerges: a missed influence costs bias, a kept null only variance. A stream
+    whose reward has never varied (a constant cost) no action moves: it is nobody's. The band
     "near significance" is the soft significance's, ``s_ij = σ((z_ij − z*) / width)``: at
     ρ = 0.2 it keeps ``z_ij ≥ z* − 1.39 width``. The default ``width = 0.5`` keeps paired
     agents' sets to the partners (precision 0.94 against 0.87 at width 1, 5 seeds; 0.99 with
@@ -390,11 +420,11 @@ class ActionTestRelevance(RunningTest):
             once established stays (0: the current significance).
         width (float): the soft significance's width in z, ``> 0``. Defaults to 0.5.
         group (str): the agents' group key. Defaults to ``"agents"``.
-        observation_key, action_key, probs_key, advantage_key, relevance_key (NestedKey):
-            default to ``(group, "observation")``, ``(group, "action")``, ``(group, "probs")``
-            (the policy's probabilities, or expected action, that the loss writes),
-            ``(group, "pairwise_advantage")`` (``Â_ij`` ``[*B, M, M, 1]``) and
-            ``(group, "relevance")``.
+        observation_key, action_key, probs_key, advantage_key, reward_key, relevance_key
+            (NestedKey): default to ``(group, "observation")``, ``(group, "action")``,
+            ``(group, "probs")`` (the policy's probabilities, or expected action, that the loss
+            writes), ``(group, "pairwise_advantage")`` (``Â_ij`` ``[*B, M, M, 1]``),
+            ``("next", group, "reward")`` and ``(group, "relevance")``.
 
     Examples:
         >>> loss = PRDLoss(actor, critic, relevance_estimator=ActionTestRelevance(n_agents))
@@ -416,6 +446,7 @@ class ActionTestRelevance(RunningTest):
         action_key: NestedKey | None = None,
         probs_key: NestedKey | None = None,
         advantage_key: NestedKey | None = None,
+        reward_key: NestedKey | None = None,
         relevance_key: NestedKey | None = None,
     ):
         # the sums of u_ij are [M, M, P]: P is known at the first batch
@@ -423,7 +454,8 @@ class ActionTestRelevance(RunningTest):
                          alpha=alpha, hold=hold, width=width, evidence_shape=None)
         self.state_conditioned = bool(state_conditioned)
         self.continuous_actions = bool(continuous_actions)
-        self._set_keys(group, observation_key, action_key, probs_key, advantage_key, relevance_key)
+        self._set_keys(group, observation_key, action_key, probs_key, advantage_key, reward_key,
+                       relevance_key)
 
     def statistic(self) -> torch.Tensor:
         """The standardised chi-square ``z_ij`` ``[M, M]`` of the evidence so far: ``nan``
@@ -451,12 +483,14 @@ class ActionTestRelevance(RunningTest):
         action: torch.Tensor,
         probs: torch.Tensor,
         advantage: torch.Tensor,
+        reward: torch.Tensor | None = None,
     ) -> None:
         """Fold one batch into the running sums.
 
         ``observation`` ``[*B, M, obs]``, ``action`` as the data holds it, ``probs``
-        ``[*B, M, A]``, ``advantage`` ``[*B, M, M, 1]``. A batch ``[trajectories, T]`` gives
-        one sample per trajectory; a flat batch one per frame.
+        ``[*B, M, A]``, ``advantage`` ``[*B, M, M, 1]``, ``reward`` ``[*B, M, 1]`` (``None``:
+        every stream varies). A batch ``[trajectories, T]`` gives one sample per trajectory;
+        a flat batch one per frame.
         """
         batch_shape, n_agents = probs.shape[:-2], self.n_agents
         if advantage.shape != batch_shape + (n_agents, n_agents, 1):
@@ -479,6 +513,7 @@ class ActionTestRelevance(RunningTest):
             else:  # frames
                 features, advantage = features.unsqueeze(1), advantage.unsqueeze(1)
             u = torch.einsum("stip,stij->sijp", features, advantage)  # [samples, M, M, P]
+        self._note_rewards(reward)
         self._fold(u, active)
 
     def _features(self, observation: torch.Tensor, centred: torch.Tensor) -> torch.Tensor:

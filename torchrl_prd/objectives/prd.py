@@ -306,7 +306,8 @@ class PRDLoss(CreditAssignmentLoss):
             self.relevance_estimator.in_keys = [keys.attention_weight]
         else:
             self.relevance_estimator.in_keys = [
-                keys.observation, keys.action, keys.probs, keys.advantage
+                keys.observation, keys.action, keys.probs, keys.advantage,
+                unravel_key(("next", keys.reward)),
             ]
         self.relevance_estimator.out_keys = [keys.relevance]
 
