@@ -188,6 +188,33 @@ def test_a_stream_whose_reward_never_varied_is_relevant_to_no_agent():
         estimator.update(observation, action, probs, advantage, reward[..., 0])
 
 
+def test_agent_fallback_keeps_every_varying_stream_for_an_agent_with_no_established_influence():
+    """Factory's early batches: the assembler (agent 2) is established on its own stream,
+    its suppliers (0, 1) on none yet, and stream 1 is a constant cost. By stream alone the
+    suppliers lose the assembler's stream; with agent_fallback they keep every stream that
+    varies (a spurious significance on the constant stream does not count as established),
+    while the assembler's row stays its own."""
+    significance = torch.tensor([[0.05, 0.99, 0.10], [0.02, 0.01, 0.05], [0.01, 0.01, 0.99]])
+    movable = torch.tensor([True, False, True])
+    kept = {}
+    for fallback in (False, True):
+        estimator = ActionTestRelevance(3, agent_fallback=fallback, hold=0.0)
+        estimator.significance = lambda: significance  # as if measured
+        estimator.count.fill_(1.0)
+        estimator.movable.copy_(movable)
+        relevance = estimator.relevance()
+        varying = significance * movable
+        expected = varying + 1 - varying.amax(-2, keepdim=True)
+        if fallback:
+            expected = expected.maximum(1 - varying.amax(-1, keepdim=True))
+        torch.testing.assert_close(relevance, expected * movable)
+        kept[fallback] = relevant_pairs(relevance, 0.01, 0.2)
+    assert kept[False][:, 2].tolist() == [False, False, True]  # suppliers cut from the bonus
+    assert kept[True][:2].tolist() == [[True, False, True]] * 2  # every stream that varies
+    # the assembler's row is unchanged: stream 0, which nobody is established on, by stream
+    assert kept[True][2].tolist() == kept[False][2].tolist() == [True, False, True]
+
+
 def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
     """s_ij = σ((z_ij − z*) / width): next to an established influencer (z* + 4), a pair at
     z* − 1 passes ρ = 0.2 (z ≥ z* − 1.39 width) at width 1 and not at 0.5 (the default); one

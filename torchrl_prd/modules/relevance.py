@@ -183,6 +183,11 @@ class RunningTest(RunningRelevance):
     fallback would give it to every agent. An ``update`` given no rewards takes every stream
     to vary.
 
+    ``agent_fallback`` also falls back by agent: ``max(s_ij + 1 − max_k s_kj, 1 − max_l
+    s_il)`` (l over the streams that vary), so an agent none of whose influences is
+    established yet keeps every stream that varies, instead of losing a stream to another
+    agent's evidence (factory's suppliers, whose assembler's own effect is found first).
+
     Args:
         n_agents (int): M.
         smoothing (float): β in ``[0, 1)``.
@@ -190,6 +195,7 @@ class RunningTest(RunningRelevance):
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``.
         hold (float): the held significance's decay per batch, in ``[0, 1]``.
         width (float): the soft significance's width in z, ``> 0``.
+        agent_fallback (bool): an agent with no established influence keeps every stream.
         evidence_shape (tuple): the trailing shape of ``u_ij`` past ``[M, M]``; ``None``: known
             at the first batch (the buffers are then sized by it, and by a checkpoint).
     """
@@ -203,6 +209,7 @@ class RunningTest(RunningRelevance):
         alpha: float,
         hold: float = 0.0,
         width: float = 1.0,
+        agent_fallback: bool = False,
         evidence_shape: tuple[int, ...] | None = (),
     ):
         super().__init__(n_agents)
@@ -218,6 +225,7 @@ class RunningTest(RunningRelevance):
             raise ValueError(f"width must be > 0, got {width}")
         self.hold = float(hold)
         self.width = float(width)
+        self.agent_fallback = bool(agent_fallback)
         self.smoothing = float(smoothing)
         self.min_action_variance = float(min_action_variance)
         self.alpha = float(alpha)
@@ -268,14 +276,18 @@ class RunningTest(RunningRelevance):
 
     def relevance(self) -> torch.Tensor:
         """``s_ij + 1 − max_k s_kj`` ``[M, M]`` (``s`` raised to the held significance with
-        ``hold``), 0 in the columns of the streams that have not varied; all ones before any
-        evidence."""
+        ``hold``; at least ``1 − max_l s_il`` with ``agent_fallback``), 0 in the columns of
+        the streams that have not varied; all ones before any evidence."""
         if not self.count.any():
             return torch.ones(self.n_agents, self.n_agents, device=self.count.device)
         significance = self.significance()
         if self.hold > 0:
             significance = torch.maximum(significance, self.held)
-        return (significance + 1 - significance.amax(-2, keepdim=True)) * self.movable
+        significance = significance * self.movable  # a constant stream: nobody's influence
+        relevance = significance + 1 - significance.amax(-2, keepdim=True)
+        if self.agent_fallback:
+            relevance = torch.maximum(relevance, 1 - significance.amax(-1, keepdim=True))
+        return relevance * self.movable
 
     def _note_rewards(self, reward: torch.Tensor | None) -> None:
         """Mark the streams whose reward ``[*B, M, 1]`` varies over every rank's batch (std
@@ -419,6 +431,8 @@ class ActionTestRelevance(RunningTest):
             (:class:`~torchrl_prd.modules.relevance.RunningTest`). Defaults to 1: an influence
             once established stays (0: the current significance).
         width (float): the soft significance's width in z, ``> 0``. Defaults to 0.5.
+        agent_fallback (bool): an agent with no established influence keeps every stream
+            (:class:`RunningTest`). Defaults to False.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, reward_key, relevance_key
             (NestedKey): default to ``(group, "observation")``, ``(group, "action")``,
@@ -441,6 +455,7 @@ class ActionTestRelevance(RunningTest):
         alpha: float = 0.05,
         hold: float = 1.0,
         width: float = 0.5,
+        agent_fallback: bool = False,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
@@ -451,7 +466,8 @@ class ActionTestRelevance(RunningTest):
     ):
         # the sums of u_ij are [M, M, P]: P is known at the first batch
         super().__init__(n_agents, smoothing=smoothing, min_action_variance=min_action_variance,
-                         alpha=alpha, hold=hold, width=width, evidence_shape=None)
+                         alpha=alpha, hold=hold, width=width,
+                         agent_fallback=agent_fallback, evidence_shape=None)
         self.state_conditioned = bool(state_conditioned)
         self.continuous_actions = bool(continuous_actions)
         self._set_keys(group, observation_key, action_key, probs_key, advantage_key, reward_key,

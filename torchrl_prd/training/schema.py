@@ -107,6 +107,7 @@ class RelevanceConfig:
     alpha: float = MISSING  # action_test, action_effect: the family-wise level over M² pairs
     hold: float = MISSING  # action_test, action_effect: the held significance's decay per batch
     width: float = MISSING  # action_test: the soft significance's width in z
+    agent_fallback: bool = MISSING  # action_test: an agent with no established influence keeps all
     effect: ActionEffectConfig = field(default_factory=ActionEffectConfig)  # action_effect
 
 
