@@ -77,6 +77,36 @@ def test_pairwise_gae_and_td_lambda_match_naive_loops(batch, team_reward):
     torch.testing.assert_close(out["agents", "pairwise_value_target"], ret, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("batch", BATCHES)
+def test_bootstrap_values_the_batch_does_not_hold_are_clipped_to_the_return_range(batch):
+    """At truncations and the batch's edge ``V_ij(s_{t+1})`` is clipped to ``[min(0, min r_j),
+    max(0, max r_j)] / (1 − γ)``; values of rows the batch holds are used as they are."""
+    loss = build_loss()
+    td = make_batch(batch, M, OBS, A, ends=ENDS)
+    td["next", "agents", "reward"] *= 1e-3  # a range the stub critic's values leave
+    out = loss.value_estimator(_with_probs(loss, td))
+    obs, next_obs = td["agents", "observation"], td["next", "agents", "observation"]
+    reward = td["next", "agents", "reward"]
+    value, next_value = StubPairwiseCritic.values(obs), StubPairwiseCritic.values(next_obs)
+    flat = reward.reshape(-1, M, 1)
+    low = flat.amin(0).clamp_max(0) / (1 - GAMMA)
+    high = flat.amax(0).clamp_min(0) / (1 - GAMMA)
+    done, term = td["next", "done"], td["next", "terminated"]
+    T = td.batch_size[-1]
+    boundary = done.clone()
+    boundary[..., T - 1, :] = True  # the batch's edge
+    clipped = torch.where(boundary[..., None, None], next_value.clamp(low, high), next_value)
+    assert not torch.equal(clipped, next_value)  # the bound is active here
+    adv, ret = torch.zeros_like(value), torch.zeros_like(value)
+    for idx in itertools.product(*map(range, td.batch_size[:-1])):
+        adv[idx], ret[idx] = naive_pairwise_gae(
+            value[idx], clipped[idx], reward[idx], done[idx], term[idx],
+            GAMMA, LMBDA, CRITIC_LMBDA,
+        )
+    torch.testing.assert_close(out["agents", "pairwise_advantage"], adv, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["agents", "pairwise_value_target"], ret, rtol=1e-5, atol=1e-6)
+
+
 def _with_probs(loss, td):
     td = td.clone(False)
     loss._write_probs(td)
@@ -272,9 +302,12 @@ def test_shifted_bootstrap_equals_a_full_next_state_pass(batch, mlp_actor):
     estimator, done = loss.value_estimator, td["next", "done"]
     time_dim = td.ndim - 1
     value = estimator._critic(td.clone(False), None)["agents", "pairwise_value"]
-    shifted = estimator._next_value(td, value, done, time_dim, None)
-    full = estimator._next_value_all(td, done, time_dim, None)
-    torch.testing.assert_close(shifted, full)
+    bounds = estimator.return_bounds(estimator.stream_rewards(td))
+    tight = (bounds[0] * 1e-3, bounds[1] * 1e-3)  # clips most of the bootstrap values
+    for clip in (None, bounds, tight):
+        shifted = estimator._next_value(td, value, done, time_dim, None, clip)
+        full = estimator._next_value_all(td, done, time_dim, None, clip)
+        torch.testing.assert_close(shifted, full)
 
 
 @pytest.mark.parametrize("hidden_dim", [None, 8])

@@ -52,6 +52,15 @@ class PairwiseGAE(ValueEstimatorBase):
     j's reward ``("next", group, "reward")[..., j, :]`` is broadcast over rows i. Truncation
     bootstraps from ``V(s_{t+1})``; termination does not.
 
+    A bootstrap value the batch does not hold (a truncation, the batch's edge) is clipped to
+    the range of discounted returns whose rewards stay within the batch's,
+    ``[min(0, min r_j), max(0, max r_j)] / (1 − γ)`` per stream: the critic never trains on
+    those states, and where states drift (an agent that keeps running, social dilemma's
+    ``x / 100`` reward) its extrapolated values feed back into its own targets and TD
+    diverges (values of 10⁵ after 2 000 episodes, every seed). Clipped, the time limit acts
+    as a termination with a bounded final value, and a critic that stays in range is
+    untouched.
+
     Keyword Args:
         gamma (float): discount. Defaults to 0.99.
         lmbda (float): GAE λ of the advantages (1.0 gives Monte-Carlo returns minus ``V_ij``).
@@ -147,13 +156,17 @@ class PairwiseGAE(ValueEstimatorBase):
         )
         if value is None:
             value = self._critic(tensordict, params).get(keys.value)
+        reward = self.stream_rewards(tensordict)
+        bounds = self.return_bounds(reward)
         if target_params is None:
-            next_value = self._next_value(tensordict, value.detach(), done, time_dim, params)
+            next_value = self._next_value(
+                tensordict, value.detach(), done, time_dim, params, bounds
+            )
         else:  # a target network: every bootstrap value comes from it
-            next_value = self._next_value_all(tensordict, done, time_dim, target_params)
+            next_value = self._next_value_all(tensordict, done, time_dim, target_params, bounds)
 
         # [*B, M, M, 1]: TD(λ) returns and GAE of r_j against V_ij for every pair
-        reward = self.stream_rewards(tensordict).expand(value.shape)
+        reward = reward.expand(value.shape)
         value = value.detach()
         advantage = gae(
             self.gamma, self.lmbda, value, next_value, reward, done, terminated, time_dim=time_dim
@@ -184,11 +197,24 @@ class PairwiseGAE(ValueEstimatorBase):
         terminated = get_checked(
             tensordict, ("next", keys.terminated), what="terminated flags [*B, 1]"
         )
-        next_value = _bootstrapped_next_value(value, bootstrap_value, done, time_dim)
-        reward = self.stream_rewards(tensordict).expand(value.shape)
+        reward = self.stream_rewards(tensordict)
+        next_value = _bootstrapped_next_value(
+            value, bootstrap_value, done, time_dim, self.return_bounds(reward)
+        )
+        reward = reward.expand(value.shape)
         return td_lambda_return(
             self.gamma, self.critic_lmbda, next_value, reward, done, terminated, time_dim=time_dim
         )
+
+    def return_bounds(self, reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Per stream j, ``[min(0, min r_j), max(0, max r_j)] / (1 − γ)`` ``[M, 1]`` from the
+        batch's :meth:`stream_rewards` ``[*B, 1, M, 1]``: where every discounted return lies
+        whose rewards stay within the batch's range. ``None`` for γ = 1 (no bound)."""
+        if self.gamma >= 1:
+            return None
+        rewards = reward.detach().reshape(-1, *reward.shape[-2:])  # [N, M, 1]
+        scale = 1 / (1 - self.gamma)
+        return rewards.amin(0).clamp_max(0) * scale, rewards.amax(0).clamp_min(0) * scale
 
     def bootstrap_inputs(self, tensordict: TensorDictBase, time_dim: int) -> TensorDictBase:
         """The next states of the rows whose trajectory does not continue in the batch
@@ -201,7 +227,7 @@ class PairwiseGAE(ValueEstimatorBase):
         boundary_td.set(keys.action, next_probs)
         return boundary_td
 
-    def _next_value(self, tensordict, value, done, time_dim, params) -> torch.Tensor:
+    def _next_value(self, tensordict, value, done, time_dim, params, bounds) -> torch.Tensor:
         """``V_ij(s_{t+1}, a_{t+1}^{-i})``: row t+1's value where the trajectory continues.
 
         Only the other rows (:meth:`bootstrap_inputs`) need the critic, on the next
@@ -209,9 +235,9 @@ class PairwiseGAE(ValueEstimatorBase):
         """
         boundary_td = self.bootstrap_inputs(tensordict, time_dim)
         bootstrap_value = self._critic(boundary_td, params).get(self.tensor_keys.value)
-        return _bootstrapped_next_value(value, bootstrap_value, done, time_dim)
+        return _bootstrapped_next_value(value, bootstrap_value, done, time_dim, bounds)
 
-    def _next_value_all(self, tensordict, done, time_dim, params) -> torch.Tensor:
+    def _next_value_all(self, tensordict, done, time_dim, params, bounds) -> torch.Tensor:
         keys = self.tensor_keys
         next_td = tensordict.get("next").clone(False)
         probs = get_checked(tensordict, keys.probs, what="policy probabilities [*B, M, A]")
@@ -223,16 +249,23 @@ class PairwiseGAE(ValueEstimatorBase):
         )
         next_probs = get_checked(next_td, keys.probs, what="next policy probabilities")
         next_td.set(keys.action, bootstrap_action_input(action, next_probs, done, time_dim))
-        return self._critic(next_td, params).get(keys.value)
+        next_value = self._critic(next_td, params).get(keys.value)
+        if bounds is None:
+            return next_value
+        boundary = (~continues(done, time_dim))[..., None, None, None]  # [*B, T, 1, 1, 1]
+        return torch.where(boundary, next_value.clamp(*bounds), next_value)
 
     def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
         """TD(λ') targets only; see :meth:`forward`."""
         return self.forward(tensordict, params=target_params).get(self.tensor_keys.value_target)
 
 
-def _bootstrapped_next_value(value, bootstrap_value, done, time_dim) -> torch.Tensor:
+def _bootstrapped_next_value(value, bootstrap_value, done, time_dim, bounds) -> torch.Tensor:
     """``V(s_{t+1})``: row t+1's ``value`` where the trajectory continues, else the critic's
-    ``bootstrap_value`` on :meth:`PairwiseGAE.bootstrap_inputs` (in their order)."""
+    ``bootstrap_value`` on :meth:`PairwiseGAE.bootstrap_inputs` (in their order), clipped to
+    ``bounds`` (:meth:`PairwiseGAE.return_bounds`; ``None``: not clipped)."""
+    if bounds is not None:
+        bootstrap_value = bootstrap_value.clamp(*bounds)
     next_value = shift_to_next(value, time_dim).clone()
     next_value[~continues(done, time_dim)] = bootstrap_value.to(next_value.dtype)
     return next_value
