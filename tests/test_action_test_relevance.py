@@ -145,8 +145,9 @@ def test_an_agent_frozen_from_its_first_batch_has_no_evidence_and_breaks_nothing
 def test_a_stream_without_an_established_influencer_keeps_every_agent():
     """Relevance s_ij + 1 − max_k s_kj: streams 0 and 2 have an influencer (agents 0 and 2),
     stream 1 none yet, so every agent keeps stream 1 (Shared-AC's credit) and PRD's relative
-    rule reads the significance in the other two."""
-    estimator = ActionTestRelevance(3)
+    rule reads the significance in the other two (the fallback by stream alone: agent 1,
+    established nowhere, would keep every stream with ``agent_fallback``)."""
+    estimator = ActionTestRelevance(3, agent_fallback=False)
     significance = torch.tensor([[0.99, 0.05, 0.02], [0.30, 0.10, 0.01], [0.01, 0.02, 0.98]])
     estimator.significance = lambda: significance  # as if measured
     estimator.count.fill_(1.0)
@@ -224,7 +225,7 @@ def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
     statistic[0, 0], statistic[1, 0], statistic[2, 0] = z_star + 4, z_star - 1, z_star - 0.5
     kept = {}
     for width in (1.0, 0.5):
-        estimator = ActionTestRelevance(3, width=width, hold=0.0)
+        estimator = ActionTestRelevance(3, width=width, hold=0.0, agent_fallback=False)
         estimator.statistic = lambda: statistic  # as if measured
         estimator.count.fill_(1.0)
         expected = torch.sigmoid((statistic - z_star) / width)

@@ -27,8 +27,9 @@ relevance:               # the estimator of how much agent i's action matters to
                         # (1: it stays, measured better at M = 30; 0: the current evidence alone)
   width: 0.5            # action_test: the soft significance σ((z − z*) / width)'s width in z
                         # (0.5 and 4 critic steps: paired agents' precision 0.99; 1 and 16: 0.87)
-  agent_fallback: false # action_test: an agent none of whose influences is established yet
+  agent_fallback: true  # action_test: an agent none of whose influences is established yet
                         # keeps every stream that varies, as a stream with none keeps every agent
+                        # (factory: every supplier found, prd_ppo 3.74 -> 8.56, 5 seeds)
   effect:               # action_effect: the effect network and its fit
     hidden: 64
     fit_steps: 16       # Adam steps per batch

@@ -384,12 +384,15 @@ class ActionTestRelevance(RunningTest):
 
     .. math::
 
-        r_{ij} = s_{ij} + 1 - \max_k s_{kj}
+        r_{ij} = \max\Big(s_{ij} + 1 - \max_k s_{kj},\; 1 - \max_l s_{il}\Big)
 
     so a stream with an established influencer keeps the agents near significance (PRD's
-    relative rule ρ reads ``s``), and a stream with none keeps every agent, Shared-AC's credit,
-    until one emerges: a missed influence costs bias, a kept null only variance. A stream
-    whose reward has never varied (a constant cost) no action moves: it is nobody's. The band
+    relative rule ρ reads ``s``), a stream with none keeps every agent, Shared-AC's credit,
+    until one emerges, and so does an agent with none (``agent_fallback``; factory's
+    suppliers, whose effect on their assembler shows only once they learn to dock, which
+    they cannot learn without that stream): a missed influence costs bias, a kept null only
+    variance. A stream whose reward has never varied (a constant cost) no action moves: it is
+    nobody's, and does not count in ``max_l``. The band
     "near significance" is the soft significance's, ``s_ij = σ((z_ij − z*) / width)``: at
     ρ = 0.2 it keeps ``z_ij ≥ z* − 1.39 width``. The default ``width = 0.5`` keeps paired
     agents' sets to the partners (precision 0.94 against 0.87 at width 1, 5 seeds; 0.99 with
@@ -432,7 +435,7 @@ class ActionTestRelevance(RunningTest):
             once established stays (0: the current significance).
         width (float): the soft significance's width in z, ``> 0``. Defaults to 0.5.
         agent_fallback (bool): an agent with no established influence keeps every stream
-            (:class:`RunningTest`). Defaults to False.
+            that varies (:class:`RunningTest`). Defaults to True.
         group (str): the agents' group key. Defaults to ``"agents"``.
         observation_key, action_key, probs_key, advantage_key, reward_key, relevance_key
             (NestedKey): default to ``(group, "observation")``, ``(group, "action")``,
@@ -455,7 +458,7 @@ class ActionTestRelevance(RunningTest):
         alpha: float = 0.05,
         hold: float = 1.0,
         width: float = 0.5,
-        agent_fallback: bool = False,
+        agent_fallback: bool = True,
         group: str = "agents",
         observation_key: NestedKey | None = None,
         action_key: NestedKey | None = None,
