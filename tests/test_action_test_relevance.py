@@ -317,6 +317,16 @@ def test_bad_options_are_named(kwargs, message):
         ActionTestRelevance(3, **kwargs)
 
 
+def small_loss(M=3, OBS=4):
+    """A PRDLoss on 3 agents with an ActionTestRelevance of its own, and the estimator."""
+    torch.manual_seed(0)
+    estimator = ActionTestRelevance(M)
+    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8),
+                   relevance_estimator=estimator)
+    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
+    return estimator, loss
+
+
 def test_in_the_loss_it_learns_once_per_joint_step_and_reading_it_does_not_update():
     """The joint step folds the batch in once; the critic-only steps and the loss's
     relevance()/relevant_set() (metrics, analysis) read it; the gate follows it."""
@@ -343,12 +353,8 @@ def test_in_the_loss_it_learns_once_per_joint_step_and_reading_it_does_not_updat
 def test_in_the_loss_it_reads_the_rewards_so_a_constant_stream_is_nobodys():
     """PRDLoss feeds the test the batch's rewards next to the advantage: a stream that pays
     the same every step leaves every agent's set, through the loss's gate too."""
-    torch.manual_seed(0)
+    estimator, loss = small_loss()
     M, OBS = 3, 4
-    estimator = ActionTestRelevance(M)
-    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8),
-                   relevance_estimator=estimator)
-    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
     assert estimator.in_keys[3:] == [("agents", "pairwise_advantage"),
                                      ("next", "agents", "reward")]
     td = make_batch((4, 6), M, OBS, A)
@@ -362,12 +368,8 @@ def test_in_the_loss_it_reads_the_rewards_so_a_constant_stream_is_nobodys():
 def test_a_precomputed_advantage_is_folded_in_once_not_per_minibatch():
     """compute_advantage folds the batch in; the loss calls on its minibatches and epochs
     (the advantage they carry) only read the estimate; update_relevance=False reads too."""
-    torch.manual_seed(0)
+    estimator, loss = small_loss()
     M, OBS = 3, 4
-    estimator = ActionTestRelevance(M)
-    loss = PRDLoss(make_actor(PerAgentLogits(M, A)), PRDCritic(M, OBS, A, embed_dim=8),
-                   relevance_estimator=estimator)
-    loss.make_value_estimator(gamma=0.9, lmbda=0.9)
     td = make_batch((4, 6), M, OBS, A)
     loss.compute_advantage(td, update_relevance=False)
     assert estimator.count.sum() == 0
