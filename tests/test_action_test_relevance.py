@@ -151,6 +151,7 @@ def test_a_stream_without_an_established_influencer_keeps_every_agent():
     significance = torch.tensor([[0.99, 0.05, 0.02], [0.30, 0.10, 0.01], [0.01, 0.02, 0.98]])
     estimator.significance = lambda: significance  # as if measured
     estimator.count.fill_(1.0)
+    estimator.movable.fill_(True)  # every stream varied
     relevance = estimator.relevance()
     torch.testing.assert_close(relevance[:, 1], significance[:, 1] + 0.90)
     torch.testing.assert_close(relevance[:, 0], significance[:, 0] + 0.01)
@@ -228,6 +229,7 @@ def test_the_width_sets_how_far_below_the_critical_value_a_pair_is_kept():
         estimator = ActionTestRelevance(3, width=width, hold=0.0, agent_fallback=False)
         estimator.statistic = lambda: statistic  # as if measured
         estimator.count.fill_(1.0)
+        estimator.movable.fill_(True)  # every stream varied
         expected = torch.sigmoid((statistic - z_star) / width)
         torch.testing.assert_close(estimator.significance(), expected)
         kept[width] = relevant_pairs(estimator.relevance(), 0.01, 0.2)[:, 0]

@@ -195,7 +195,8 @@ class RunningTest(RunningRelevance):
         alpha (float): the family-wise level of ``z*``, in ``(0, 1)``.
         hold (float): the held significance's decay per batch, in ``[0, 1]``.
         width (float): the soft significance's width in z, ``> 0``.
-        agent_fallback (bool): an agent with no established influence keeps every stream.
+        agent_fallback (bool): an agent with no established influence keeps every stream that
+            varies.
         evidence_shape (tuple): the trailing shape of ``u_ij`` past ``[M, M]``; ``None``: known
             at the first batch (the buffers are then sized by it, and by a checkpoint).
     """
@@ -237,9 +238,9 @@ class RunningTest(RunningRelevance):
         shape = (0,) if evidence_shape is None else (n_agents, n_agents, *evidence_shape)
         self.register_buffer("sum", torch.zeros(shape))
         self.register_buffer("sum_sq", torch.zeros(shape))
-        # per stream j: whether its reward has varied in a batch so far (all, before any)
-        self.register_buffer("movable", torch.ones(n_agents, dtype=torch.bool))
-        self.register_buffer("rewards_seen", torch.zeros((), dtype=torch.bool))
+        # per stream j: whether its reward has varied in a batch so far (every update marks
+        # its streams before folding, so the relevance, all ones before any fold, reads it set)
+        self.register_buffer("movable", torch.zeros(n_agents, dtype=torch.bool))
         if self.hold > 0:  # the held significance h_ij after the last batch, and the batches
             self.register_buffer("held", torch.zeros(n_agents, n_agents))
             self.register_buffer("looks", torch.zeros(()))
@@ -303,9 +304,7 @@ class RunningTest(RunningRelevance):
         frames = reward.detach().reshape(-1, self.n_agents).double()
         mean = self._mean(frames)
         rms = self._mean(frames.pow(2)).mean().sqrt()
-        varies = self._std(frames, mean) > 1e-6 * rms
-        self.movable.copy_(varies | (self.movable & self.rewards_seen))
-        self.rewards_seen.fill_(True)
+        self.movable |= self._std(frames, mean) > 1e-6 * rms
 
     def _active(self, centred: torch.Tensor) -> torch.Tensor:
         """Whether each agent's action variance ``E Σ_a c_ia²`` over the samples ``[N, M, A]``
