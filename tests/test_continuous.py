@@ -220,7 +220,9 @@ def test_objective_scores_actions_summed_over_action_dims(distribution_class):
     torch.manual_seed(0)
     module = PerAgentGaussian()
     actor = gaussian_actor(module, distribution_class)
-    loss = PRDLoss(actor, zero_value_critic(), mode="shared", entropy_coeff=0.0)
+    loss = PRDLoss(
+        actor, zero_value_critic(), mode="shared", entropy_coeff=0.0, center_advantage=False
+    )
     loss.make_value_estimator(gamma=0.9, lmbda=0.7)
     td = continuous_batch(actor)
     out = loss(td)

@@ -118,12 +118,18 @@ def _with_probs(loss, td):
     "mode,team_reward",
     [("prd", False), ("prd_soft", False), ("shared", False), ("greedy", False), ("greedy", True)],
 )
-def test_objective_uses_the_formula_advantage(batch, mode, team_reward):
-    loss = build_loss(mode, team_reward)
+@pytest.mark.parametrize("center", [False, True])
+def test_objective_uses_the_formula_advantage(batch, mode, team_reward, center):
+    """A_i = Σ_j g_ij Â_ij; with ``center_advantage``, less its mean over the batch, per agent."""
+    loss = build_loss(mode, team_reward, center_advantage=center)
     td = make_batch(batch, M, OBS, A, ends=ENDS)
     out = loss(td)
     adv, _ = naive_expected(td, team_reward)
     agent_adv = (expected_gate(mode).unsqueeze(-1) * adv).sum(-2)  # [*B, M, 1]
+    mean = agent_adv.reshape(-1, M, 1).mean(0)
+    assert mean.abs().max() > 1e-3  # the two cases differ
+    if center:
+        agent_adv = agent_adv - mean
     dist = loss.actor_network.get_dist(td)
     log_prob = dist.log_prob(td["agents", "action"]).unsqueeze(-1)
     torch.testing.assert_close(out["loss_objective"], -(log_prob * agent_adv).mean())

@@ -17,7 +17,8 @@ optimiser step sees the gradient of the *global* minibatch, whatever the number 
 
 So one update on N ranks equals the update of one process on the ranks' batches concatenated,
 up to the order of float sums, for losses that are plain means over their samples (TorchRL's
-default ``reduction="mean"``, no mask keys, no advantage normalised over the batch) and draw no
+default ``reduction="mean"``, no mask keys, no advantage normalised over one rank's batch:
+:class:`~torchrl_prd.PRDLoss` centres its advantages through ``sum_over_ranks``) and draw no
 random numbers of their own (a continuous policy's sampled entropy draws from each rank's
 stream). Adam turns a gradient that is pure float noise (one the maths makes zero, e.g. the
 query LayerNorm's bias under centred queries) into full steps whose sign follows that noise,

@@ -8,6 +8,8 @@ mode: prd               # the credit gate: prd | prd_soft | shared | greedy
 team_reward: false      # true: every stream is the team reward (Global-GAE)
 gae_lambda: 0.98        # λ of the pairwise GAE advantages Â_ij
 clip_epsilon: null      # a float gives PPO-style ratio clipping
+center_advantage: true  # A_i minus its mean over the batch: E_π[A_i | s] = 0, so the mean is
+                        # the critic's error (factory prd_ppo: 5.93 -> 11.99, docs/results.md)
 relevance_threshold:    # ε rises linearly from start to end over the first `episodes`
   start: 0.0
   end: 0.01

@@ -5,5 +5,6 @@ defaults:
   - _self_
 name: prd_ac_effect
 critic_minibatch_episodes: 2  # 16 critic steps per batch, as its results were measured (not 4)
+center_advantage: false  # measured without it (today's default was measured with the action test)
 relevance:
   estimator: action_effect

@@ -150,6 +150,13 @@ class PRDLoss(CreditAssignmentLoss):
         team_reward (bool): replace every reward stream by the sum of all agents' rewards.
         clip_epsilon (float, optional): ``None`` (default) is the paper's plain actor-critic; a
             float clips the ratio to the log-probs stored at collection (PRD-MAPPO style).
+        center_advantage (bool): subtract from each ``Â_ij`` its mean over the batch's frames
+            (default; :meth:`centred_advantage`), so that each agent's advantage ``A_i`` loses
+            its batch mean. ``E_π[A_i | s] = 0`` for a true advantage, so the
+            mean is the critic's error; left in, it pushes every sampled action of the batch
+            up or down together (factory: batch means of std 0.2-0.3 beside a within-batch
+            std of 0.17, and 3 of 5 ``prd_ppo`` seeds stalled, ``docs/results.md``).
+            ``False`` (:meth:`paper`) is the paper's.
         entropy_coeff (float): entropy bonus weight. Defaults to 1e-3.
         critic_coeff (float): critic loss weight. Defaults to 1.0.
         loss_critic_type (str): ``"smooth_l1"`` (Huber, default), ``"l2"`` or ``"l1"``.
@@ -235,6 +242,7 @@ class PRDLoss(CreditAssignmentLoss):
         relative_threshold: float = 0.2,
         team_reward: bool = False,
         clip_epsilon: float | None = None,
+        center_advantage: bool = True,
         entropy_coeff: float = 1e-3,
         critic_coeff: float = 1.0,
         loss_critic_type: str = "smooth_l1",
@@ -267,6 +275,9 @@ class PRDLoss(CreditAssignmentLoss):
         self.mode = mode
         self.team_reward = team_reward
         self.clip_epsilon = clip_epsilon
+        self.center_advantage = center_advantage
+        # set by DataParallel: a batch statistic's sum over the ranks; None: this batch alone
+        self.sum_over_ranks = None
         self.register_coeff_buffer("relevance_threshold", float(relevance_threshold))
         self.relative_threshold = float(relative_threshold)
         # a named estimator is built here and follows the loss's keys (group, set_keys); a
@@ -320,7 +331,11 @@ class PRDLoss(CreditAssignmentLoss):
         step per episode (batches of one episode, ``ActorCriticUpdater(...,
         critic_minibatch_episodes=0)``); ``kwargs`` override the rest.
         """
-        paper = {"relative_threshold": 0.0, "relevance_estimator": "attention"}
+        paper = {
+            "relative_threshold": 0.0,
+            "relevance_estimator": "attention",
+            "center_advantage": False,
+        }
         return cls(actor_network, critic_network, **{**paper, **kwargs})
 
     def _extra_in_keys(self) -> list[NestedKey]:
@@ -354,12 +369,31 @@ class PRDLoss(CreditAssignmentLoss):
         gate = self.credit_gate(relevance)
         return gated_advantage(pairwise_advantage, gate), gate
 
+    def centred_advantage(self, pairwise_advantage: torch.Tensor) -> torch.Tensor:
+        """``Â_ij`` less its mean over the batch's frames, per pair, with ``center_advantage``
+        (as given without). Under :class:`~torchrl_prd.distributed.DataParallel` the mean is
+        over every rank's batch (``sum_over_ranks``), so N ranks centre as one process would.
+        With a gate constant over the frames (the action test's) ``A_i`` loses exactly its
+        batch mean."""
+        dims = tuple(range(pairwise_advantage.dim() - 3))
+        if not self.center_advantage or not dims:
+            return pairwise_advantage
+        if self.sum_over_ranks is None:
+            return pairwise_advantage - pairwise_advantage.mean(dims, keepdim=True)
+        frames = pairwise_advantage.new_tensor(float(pairwise_advantage[..., 0, 0, 0].numel()))
+        local = pairwise_advantage.sum(dims, keepdim=True)
+        mean = self.sum_over_ranks(local) / self.sum_over_ranks(frames)
+        # a rank whose batch overflowed fails its step (the updater says so on every rank);
+        # the others keep their own mean, so that their loss stays finite and says "another rank"
+        mean = torch.where(torch.isfinite(mean), mean, local / frames)
+        return pairwise_advantage - mean
+
     @torch.no_grad()
     def compute_advantage(
         self, tensordict: TensorDictBase, *, update_relevance: bool = True
     ) -> TensorDictBase:
-        """A shallow copy of ``tensordict`` with pairwise advantages, targets, the critic's
-        outputs and the relevance.
+        """A shallow copy of ``tensordict`` with pairwise advantages (centred:
+        :meth:`centred_advantage`), targets, the critic's outputs and the relevance.
 
         :meth:`forward` reuses an advantage it finds, and the relevance that came with it, so
         several epochs on one batch (PPO style) keep the credit of the critic that was current
@@ -373,6 +407,8 @@ class PRDLoss(CreditAssignmentLoss):
         self._estimate(tensordict)  # writes the critic's outputs too
         relevance = self._estimate_relevance(tensordict, update=update_relevance)
         tensordict.set(self.tensor_keys.relevance, relevance)
+        advantage = tensordict.get(self.tensor_keys.advantage)  # the relevance read it raw
+        tensordict.set(self.tensor_keys.advantage, self.centred_advantage(advantage))
         return tensordict
 
     @torch.no_grad()
@@ -564,6 +600,8 @@ class PRDLoss(CreditAssignmentLoss):
             # a precomputed advantage comes back every minibatch and epoch: fold it in once,
             # where it was computed (compute_advantage), not here
             relevance = self._estimate_relevance(outputs, update=not precomputed)
+        if not precomputed:  # a precomputed advantage is used as given (compute_advantage centres)
+            pairwise_advantage = self.centred_advantage(pairwise_advantage)
         advantage, gate = self.agent_advantage(pairwise_advantage.detach(), relevance)
         loss_critic, ev = self.loss_critic(tensordict, value)
         target = tensordict.get(self.tensor_keys.value_target)

@@ -127,6 +127,7 @@ def make_loss(cfg: DictConfig, env: EnvBase, actor) -> LossModule:
             relative_threshold=algo.relevance_threshold.relative,
             team_reward=algo.team_reward,
             clip_epsilon=algo.clip_epsilon,
+            center_advantage=algo.center_advantage,
             relevance_estimator=make_relevance_estimator(algo.relevance, env),
             **common,
         )

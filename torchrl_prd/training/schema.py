@@ -120,6 +120,7 @@ class PRDAlgorithmConfig(AlgorithmConfig):
     team_reward: bool = MISSING  # every stream is the team reward (Global-GAE)
     gae_lambda: float = MISSING  # λ of the pairwise GAE advantages
     clip_epsilon: Optional[float] = MISSING  # PPO-style ratio clipping; null: none
+    center_advantage: bool = MISSING  # A_i minus its mean over the batch
     relevance_threshold: ThresholdScheduleConfig = field(  # ε's schedule and ρ
         default_factory=ThresholdScheduleConfig
     )
