@@ -49,7 +49,7 @@ def test_the_snippet_as_printed_reaches_the_examples_relevant_sets():
     """As printed: paired agents M = 8, 120 batches of 32 episodes (3 840).
 
     As printed, with the default ActionTestRelevance and 4 critic-only steps per batch, it
-    ended at precision 1.00, recall 1.00 and team reward 7.45 on these four batches. The
+    ended at precision 1.00, recall 1.00 and team reward 7.44 on these four batches. The
     example at this budget (5 seeds, one thread, docs/results.md) ends at precision 1.00,
     1.00, 0.95, 1.00, 1.00, recall 1.00 and team reward 6.38 ± 0.08: the bars are the issue's
     precision 0.9, recall within 0.02 and the reward within one std of the example's.
