@@ -80,6 +80,14 @@ def test_mappo_critic_reads_every_agent_and_ippo_only_its_own(algorithm, central
     assert not torch.allclose(before[:, 0], before[:, 2])
 
 
+@pytest.mark.parametrize("normalize", [False, True])
+def test_normalize_advantage_reaches_clip_ppo(normalize):
+    """``algorithm.normalize_advantage``: TorchRL's own option, off by default (as measured)."""
+    loss = ppo_loss("mappo", f"algorithm.normalize_advantage={str(normalize).lower()}")
+    assert loss.normalize_advantage is normalize
+    assert ppo_loss("mappo").normalize_advantage is False
+
+
 def test_baselines_use_the_prd_actor():
     prd = ppo_loss("mappo").actor_network_params  # the same builder as PRD's actor
     cfg = validate_config(tiny_config(*THREE_AGENTS))

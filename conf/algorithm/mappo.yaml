@@ -11,3 +11,5 @@ clip_epsilon: 0.2
 epochs: 4
 team_reward: true         # each agent's reward is the team's sum, as MAPPO/IPPO on cooperative
                           # tasks; false: its own stream (on paired_agents no agent can move it)
+normalize_advantage: false  # TorchRL's default; true standardises the advantage over the batch's
+                          # frames and agents (pooled, so one scale for every agent's reward)

@@ -188,7 +188,7 @@ def _make_ppo_loss(cfg: DictConfig, env: EnvBase, actor, common: dict) -> ClipPP
         actor,
         make_ppo_critic(cfg, env),
         clip_epsilon=algo.clip_epsilon,
-        normalize_advantage=False,  # over agents with different reward scales: not pooled
+        normalize_advantage=algo.normalize_advantage,
         **common,
     )
     loss.set_keys(

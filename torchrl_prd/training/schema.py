@@ -137,6 +137,7 @@ class PPOAlgorithmConfig(AlgorithmConfig):
     gae_lambda: float = MISSING  # λ of GAE, whose λ-returns are the critic's targets
     clip_epsilon: float = MISSING  # the ratio clipping
     team_reward: bool = MISSING  # every agent learns from the team's summed reward
+    normalize_advantage: bool = MISSING  # ClipPPOLoss's: the advantage standardised over the batch
 
 
 @dataclass
