@@ -34,7 +34,15 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-__all__ = ["DataParallel", "SingleProcess"]
+__all__ = ["DataParallel", "SingleProcess", "sample_mean"]
+
+
+def sample_mean(values: torch.Tensor, sum_over_ranks=None) -> torch.Tensor:
+    """The mean over the samples ``values[N, ...]`` of every rank's batch: through
+    ``sum_over_ranks`` (a module's hook, :meth:`DataParallel.sum`), or of this batch alone."""
+    if sum_over_ranks is None:
+        return values.mean(0)
+    return sum_over_ranks(values.sum(0)) / sum_over_ranks(values.new_tensor(float(len(values))))
 
 
 class SingleProcess:

@@ -34,6 +34,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_prd.distributed import sample_mean
 from torchrl_prd.modules.action_spaces import onehot_actions
 
 __all__ = [
@@ -142,9 +143,7 @@ class RunningRelevance(TensorDictModuleBase):
 
     def _mean(self, values: torch.Tensor) -> torch.Tensor:
         """The mean over the samples ``[N, ...]`` of every rank's batch."""
-        if self.sum_over_ranks is None:
-            return values.mean(0)
-        return self._total(values.sum(0)) / self._total(values.new_tensor(float(len(values))))
+        return sample_mean(values, self.sum_over_ranks)
 
     def _std(self, values: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """The unbiased std over the samples ``[N, ...]`` of every rank's batch."""

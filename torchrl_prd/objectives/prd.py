@@ -23,6 +23,7 @@ from tensordict.nn import (
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.utils import _cache_values, distance_loss
 
+from torchrl_prd.distributed import sample_mean
 from torchrl_prd.modules.action_spaces import sum_action_dims
 from torchrl_prd.modules.relevance import (
     ActionTestRelevance, AttentionRelevance, RunningRelevance,
@@ -375,17 +376,14 @@ class PRDLoss(CreditAssignmentLoss):
         over every rank's batch (``sum_over_ranks``), so N ranks centre as one process would.
         With a gate constant over the frames (the action test's) ``A_i`` loses exactly its
         batch mean."""
-        dims = tuple(range(pairwise_advantage.dim() - 3))
-        if not self.center_advantage or not dims:
+        if not self.center_advantage or pairwise_advantage.dim() <= 3:  # no frames to average
             return pairwise_advantage
-        if self.sum_over_ranks is None:
-            return pairwise_advantage - pairwise_advantage.mean(dims, keepdim=True)
-        frames = pairwise_advantage.new_tensor(float(pairwise_advantage[..., 0, 0, 0].numel()))
-        local = pairwise_advantage.sum(dims, keepdim=True)
-        mean = self.sum_over_ranks(local) / self.sum_over_ranks(frames)
-        # a rank whose batch overflowed fails its step (the updater says so on every rank);
-        # the others keep their own mean, so that their loss stays finite and says "another rank"
-        mean = torch.where(torch.isfinite(mean), mean, local / frames)
+        frames = pairwise_advantage.reshape(-1, *pairwise_advantage.shape[-3:])
+        mean = sample_mean(frames, self.sum_over_ranks)
+        if self.sum_over_ranks is not None:
+            # a rank whose batch overflowed fails its step (the updater says so on every rank);
+            # the others keep their own mean: their loss stays finite and says "another rank"
+            mean = torch.where(torch.isfinite(mean), mean, frames.mean(0))
         return pairwise_advantage - mean
 
     @torch.no_grad()
