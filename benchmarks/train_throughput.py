@@ -55,8 +55,10 @@ default 32 envs and a larger batch (64 / 128); ``--all-tasks`` adds the other pa
 is ``task[:M[:num_envs]]``; M defaults to the task config's, num_envs to ``--num-envs``
 (``research``: 1, the research code's batch). ``--profile`` times the parts of the update on
 each run's last batch (advantage, loss forward, backward, optimiser steps, critic-only steps,
-relevance metrics) and prints torch's top operators. Trailing arguments are Hydra overrides
-for every row. On a machine that other jobs share, ``--threads 1`` keeps the timings sane: two
+relevance metrics), then profiles one whole update: its wall time split into the matrix
+products' operators, the other operators and the time outside any operator (Python,
+tensordict, autograd's bookkeeping), and torch's top operators. Trailing arguments are Hydra
+overrides for every row. On a machine that other jobs share, ``--threads 1`` keeps the timings sane: two
 threads on oversubscribed cores wait on each other (10-40x slower updates, seen here).
 """
 from __future__ import annotations
@@ -290,10 +292,34 @@ def profile_update(run: TrainingRun, data, influence) -> None:
         print(f"    {name:<40} {seconds:8.3f} s")
 
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-        with autocast(precision, cfg.device):
-            critic_loss = loss(data)["loss_critic"]
-        critic_loss.backward()
-    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+        start = time.perf_counter()
+        run.update(batch)
+        wall = time.perf_counter() - start
+    averages = prof.key_averages()
+    print(operator_split(averages, wall))
+    print(averages.table(sort_by="self_cpu_time_total", row_limit=12))
+
+
+# the operators that run matrix products (forward and backward of Linear, matmul, bmm)
+MATRIX_PRODUCTS = frozenset(
+    ["aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addmv_", "aten::mv"]
+)
+
+
+def operator_split(averages, wall: float) -> str:
+    """One update's wall time split into the matrix products' operators, the other operators
+    (element-wise passes, reductions, copies, the optimisers' kernels) and what runs outside
+    any operator (Python, tensordict, autograd's bookkeeping), from a profile of it."""
+    ops = [e for e in averages if e.key.startswith("aten::")]
+    matmul = sum(e.self_cpu_time_total for e in ops if e.key in MATRIX_PRODUCTS) / 1e6
+    other = sum(e.self_cpu_time_total for e in ops if e.key not in MATRIX_PRODUCTS) / 1e6
+    outside = max(wall - matmul - other, 0.0)
+    calls = sum(e.count for e in ops)
+    return (
+        f"  one profiled update: {wall:.3f} s wall, {calls} operator calls; "
+        f"matrix products {matmul:.3f} s ({matmul / wall:.0%}), other operators {other:.3f} s "
+        f"({other / wall:.0%}), outside operators {outside:.3f} s ({outside / wall:.0%})"
+    )
 
 
 def speed_ups(results: dict[str, dict[str, float]]) -> tuple[str, str]:
