@@ -296,30 +296,39 @@ def profile_update(run: TrainingRun, data, influence) -> None:
         run.update(batch)
         wall = time.perf_counter() - start
     averages = prof.key_averages()
-    print(operator_split(averages, wall))
+    split = operator_split(averages, wall)
+    print(
+        f"  one profiled update: {wall:.3f} s wall, {split['calls']} operator calls; "
+        + ", ".join(
+            f"{name.replace('_', ' ')} {split[name]:.3f} s ({split[name] / wall:.0%})"
+            for name in ("matrix_products", "other_operators", "outside_operators")
+        )
+    )
     print(averages.table(sort_by="self_cpu_time_total", row_limit=12))
 
 
 # the operators that run matrix products (forward and backward of Linear, matmul, bmm)
 MATRIX_PRODUCTS = frozenset(
-    ["aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addmv_", "aten::mv"]
+    ["aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addmv", "aten::addmv_",
+     "aten::mv"]
 )
 
 
-def operator_split(averages, wall: float) -> str:
-    """One update's wall time split into the matrix products' operators, the other operators
-    (element-wise passes, reductions, copies, the optimisers' kernels) and what runs outside
-    any operator (Python, tensordict, autograd's bookkeeping), from a profile of it."""
+def operator_split(averages, wall: float) -> dict[str, float]:
+    """One update's ``wall`` seconds split by a profile of it (``key_averages()``): the matrix
+    products' operators (:data:`MATRIX_PRODUCTS`), the other ATen operators (element-wise
+    passes, reductions, copies, the optimisers' kernels) and the time outside any operator
+    (Python, tensordict, autograd's bookkeeping), in seconds; ``calls``: the operator calls.
+    Self times, so an operator that calls another is not counted twice."""
     ops = [e for e in averages if e.key.startswith("aten::")]
     matmul = sum(e.self_cpu_time_total for e in ops if e.key in MATRIX_PRODUCTS) / 1e6
     other = sum(e.self_cpu_time_total for e in ops if e.key not in MATRIX_PRODUCTS) / 1e6
-    outside = max(wall - matmul - other, 0.0)
-    calls = sum(e.count for e in ops)
-    return (
-        f"  one profiled update: {wall:.3f} s wall, {calls} operator calls; "
-        f"matrix products {matmul:.3f} s ({matmul / wall:.0%}), other operators {other:.3f} s "
-        f"({other / wall:.0%}), outside operators {outside:.3f} s ({outside / wall:.0%})"
-    )
+    return {
+        "matrix_products": matmul,
+        "other_operators": other,
+        "outside_operators": max(wall - matmul - other, 0.0),
+        "calls": sum(e.count for e in ops),
+    }
 
 
 def speed_ups(results: dict[str, dict[str, float]]) -> tuple[str, str]:

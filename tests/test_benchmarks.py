@@ -1,10 +1,12 @@
 """The training-throughput benchmark's helpers on a tiny run: rows, the matmul peak, the
-update's FLOP count and the interleaved fp32 / bf16 measurement."""
+update's FLOP count, the profile's split and the interleaved fp32 / bf16 measurement."""
 from __future__ import annotations
 
 import importlib.util
 import sys
+from types import SimpleNamespace
 
+import pytest
 import torch
 from conftest import ROOT, tiny_config
 
@@ -60,6 +62,24 @@ def test_measure_runs_both_precisions_side_by_side():
         assert result["steps_per_s"] > 0 and result["update"] > 0
     assert results["fp32"]["update_flops"] == results["bf16"]["update_flops"] > 0
     assert bench.speed_ups(results)[0].endswith("x")
+
+
+def test_operator_split_counts_each_operator_once_and_the_rest_as_outside():
+    def event(key, self_us, count=1):
+        return SimpleNamespace(key=key, self_cpu_time_total=self_us, count=count)
+
+    averages = [
+        event("aten::mm", 300_000, 4),  # self times in microseconds, as the profiler's
+        event("aten::addmm", 100_000, 2),
+        event("aten::tanh", 50_000, 2),
+        event("aten::linear", 10_000, 2),  # calls addmm: its self time is its own share only
+        event("Optimizer.step#Adam.step", 40_000),  # not an operator: counted as outside
+    ]
+    split = bench.operator_split(averages, wall=0.6)
+    assert split["matrix_products"] == pytest.approx(0.4)
+    assert split["other_operators"] == pytest.approx(0.06)
+    assert split["outside_operators"] == pytest.approx(0.14)
+    assert split["calls"] == 10
 
 
 critic_steps = load_benchmark("critic_steps")
