@@ -49,6 +49,8 @@ Usage::
     python benchmarks/train_throughput.py --rows paired_agents:30:research --precisions bf16
     python benchmarks/train_throughput.py --rows paired_agents:30:64 --profile
     python benchmarks/train_throughput.py --rows collision_v1:8:128 --algorithms prd_ac coma
+    python benchmarks/train_throughput.py --rows paired_agents:30:32 --algorithms prd_ac \
+        prd_ac,algorithm.critic_in_joint_step=false mappo   # an algorithm's own overrides
 
 The default rows are the two reference tasks, each at the research code's batch, the example's
 default 32 envs and a larger batch (64 / 128); ``--all-tasks`` adds the other paper tasks. A row
@@ -365,7 +367,9 @@ def main() -> None:
     parser.add_argument("--all-tasks", action="store_true",
                         help=f"add the other paper tasks' rows: {' '.join(OTHER_TASK_ROWS)}")
     parser.add_argument("--num-envs", type=int, default=64, help="default envs per row")
-    parser.add_argument("--algorithms", nargs="+", default=["prd_ac"])
+    parser.add_argument("--algorithms", nargs="+", default=["prd_ac"],
+                        help="algorithm names, each optionally with Hydra overrides of its own "
+                        "after commas, e.g. prd_ac,algorithm.critic_in_joint_step=false")
     parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS),
                         choices=list(PRECISIONS), help="optim.precision of each row's runs")
     parser.add_argument("--iterations", type=int, default=3,
@@ -404,8 +408,9 @@ def main() -> None:
     for row in rows:
         iterations = args.research_iterations if row.num_envs == 1 else args.iterations
         # every algorithm and precision of a row in one measurement, iterations interleaved
-        cfgs = {(algorithm, precision): compose_config(row, algorithm, precision, iterations,
-                                                       args.overrides)
+        cfgs = {(algorithm, precision): compose_config(
+                    row, algorithm.split(",")[0], precision, iterations,
+                    [*args.overrides, *algorithm.split(",")[1:]])
                 for algorithm in args.algorithms for precision in args.precisions}
         measured = measure(cfgs, profile=args.profile)
         for algorithm in args.algorithms:

@@ -48,6 +48,8 @@ algorithm:                # the loss, its value estimator and its update per bat
   minibatches: 1          # random minibatches of frames per pass (> 1: advantages fixed per batch)
   critic_minibatch_episodes: 8  # then critic-only steps on minibatches of N episodes (0: none): 4
                           # per batch; paper: 1 joint step per episode (docs/results.md)
+  critic_in_joint_step: true  # the joint step steps the critic too; false: the actor alone, the
+                          # critic in its own steps only
 
 optim:                    # the per-batch update's optimisers: ActorCriticUpdater (make_updater)
   actor_lr: 1.0e-3

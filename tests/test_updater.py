@@ -53,6 +53,24 @@ def test_critic_steps_touch_only_the_critic():
     assert not actor_optim.state
 
 
+def test_joint_step_without_the_critic_steps_the_actor_alone():
+    loss = prd_loss()
+    data = make_batch((8, 6), n_agents=M, obs_dim=OBS, n_actions=A)
+    updater = ActorCriticUpdater(loss, critic_minibatch_episodes=4, critic_in_joint_step=False)
+    actor, critic = snapshot(loss.actor_network_params), snapshot(loss.critic_network_params)
+    terms = updater.joint_step(data)
+    assert "loss_critic" in terms.keys()  # still computed and reported, not stepped
+    assert all(changed(actor, loss.actor_network_params))
+    assert not any(changed(critic, loss.critic_network_params))
+    assert all(p.grad is None for p in loss.critic_network_params.values(True, True))
+    assert not updater.critic_optim.state
+    updater(data)  # the whole update: the critic learns in its own 2 steps only
+    assert {int(s["step"]) for s in updater.critic_optim.state.values()} == {2}
+    assert {int(s["step"]) for s in updater.actor_optim.state.values()} == {2}
+    with pytest.raises(ValueError, match="critic_in_joint_step=False needs critic-only steps"):
+        ActorCriticUpdater(loss, critic_minibatch_episodes=0, critic_in_joint_step=False)
+
+
 @pytest.mark.parametrize("loss_name", ["prd", "coma"])
 def test_critic_loss_is_the_forward_critic_term_without_running_the_actor(loss_name):
     """critic_loss on with_policy_inputs' data gives forward's loss_critic; the actor does not

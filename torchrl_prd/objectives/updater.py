@@ -14,7 +14,8 @@ So the update of a batch is
 
 1. a joint step: one backward pass of ``loss_objective + loss_entropy + loss_critic`` (each
    term reaches only its own network), one clipped Adam step per network
-   (``epochs`` × ``minibatches`` of them for PPO-style losses);
+   (``epochs`` × ``minibatches`` of them for PPO-style losses); with
+   ``critic_in_joint_step=False`` the actor's terms and step alone;
 2. critic-only steps on disjoint random minibatches of ``critic_minibatch_episodes`` whole
    trajectories, each against TD(λ) targets recomputed with the current critic; the actor is
    fixed, so a credit-assignment loss runs it once for all of them;
@@ -105,6 +106,10 @@ class ActorCriticUpdater:
             data must be ``[trajectories, T]`` (a collector's batch of a vectorised env is
             ``[num_envs, T]``).
         epochs (int): passes of the joint step over the batch. Defaults to 1.
+        critic_in_joint_step (bool): whether the joint step steps the critic too, on its
+            ``loss_critic`` term. ``False``: the joint step steps the actor alone, and the
+            critic learns in its own steps only (it needs ``critic_minibatch_episodes > 0``).
+            Defaults to True.
         minibatches (int): random minibatches of frames per epoch (PPO). Defaults to 1.
         schedules (iterable of LinearSchedule): stepped by the episodes that ended in each
             batch, e.g. PRD's ε from 0 to 0.01 over the first 15k episodes.
@@ -134,6 +139,7 @@ class ActorCriticUpdater:
         critic_minibatch_episodes: int = 8,
         epochs: int = 1,
         minibatches: int = 1,
+        critic_in_joint_step: bool = True,
         schedules: Iterable[LinearSchedule] = (),
         target_updater=None,
         precision: str = "fp32",
@@ -150,6 +156,11 @@ class ActorCriticUpdater:
                 raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
         if not max_grad_norm > 0:
             raise ValueError(f"max_grad_norm must be > 0, got {max_grad_norm}")
+        if not critic_in_joint_step and critic_minibatch_episodes == 0:
+            raise ValueError(
+                "critic_in_joint_step=False needs critic-only steps (critic_minibatch_episodes "
+                "> 0): the critic would never learn"
+            )
         if minibatches > 1 and isinstance(loss, CreditAssignmentLoss) and not isinstance(
             loss, PRDLoss
         ):
@@ -169,6 +180,7 @@ class ActorCriticUpdater:
         self.critic_minibatch_episodes = int(critic_minibatch_episodes)
         self.epochs = int(epochs)
         self.minibatches = int(minibatches)
+        self.critic_in_joint_step = bool(critic_in_joint_step)
         self.schedules = list(schedules)
         self.target_updater = target_updater
         self.precision = precision
@@ -222,14 +234,18 @@ class ActorCriticUpdater:
         return data
 
     def joint_step(self, data: TensorDictBase) -> TensorDictBase:
-        """``epochs`` passes over ``data``, one actor and one critic step per minibatch of
-        frames; returns the first step's loss terms. Raises :class:`NonFiniteLossError`
+        """``epochs`` passes over ``data``, one actor and (``critic_in_joint_step``) one
+        critic step per minibatch of frames; returns the first step's loss terms. Raises :class:`NonFiniteLossError`
         before stepping if a term is not finite."""
         if self.epochs > 1 or self.minibatches > 1:
             data = self.fixed_advantage(data)  # a frame carries its advantage from here on
         first = None
-        actor_and_critic = (self.actor_optim, self.critic_optim)
-        joint = ("loss_objective", "loss_entropy", "loss_critic")
+        if self.critic_in_joint_step:
+            optimizers = (self.actor_optim, self.critic_optim)
+            joint = ("loss_objective", "loss_entropy", "loss_critic")
+        else:  # the critic's term is still computed (and returned), not stepped
+            optimizers = (self.actor_optim,)
+            joint = ("loss_objective", "loss_entropy")
         for _ in range(self.epochs):
             if self.minibatches == 1:  # the whole batch, an equal share on each rank
                 batches = ((data, 1 / self.ranks.world_size),)
@@ -246,7 +262,7 @@ class ActorCriticUpdater:
                 )
             for batch, share in batches:
                 terms = self._step(
-                    lambda: self.loss(batch), joint, actor_and_critic, share, data_device(data)
+                    lambda: self.loss(batch), joint, optimizers, share, data_device(data)
                 )
                 first = terms if first is None else first
         return first

@@ -234,6 +234,7 @@ def make_updater(
         critic_minibatch_episodes=cfg.algorithm.critic_minibatch_episodes,
         epochs=cfg.algorithm.epochs,
         minibatches=cfg.algorithm.minibatches,
+        critic_in_joint_step=cfg.algorithm.critic_in_joint_step,
         schedules=[] if threshold is None else [threshold],
         target_updater=make_target_updater(cfg, loss),
         precision=cfg.optim.precision,
