@@ -59,8 +59,9 @@ is ``task[:M[:num_envs]]``; M defaults to the task config's, num_envs to ``--num
 each run's last batch (advantage, loss forward, backward, optimiser steps, critic-only steps,
 relevance metrics), then profiles one whole update: its wall time split into the matrix
 products' operators, the other operators and the time outside any operator (Python,
-tensordict, autograd's bookkeeping), and torch's top operators. Trailing arguments are Hydra
-overrides for every row. On a machine that other jobs share, ``--threads 1`` keeps the timings sane: two
+tensordict, autograd's bookkeeping), and torch's top operators. An ``--algorithms`` entry may
+carry Hydra overrides of its own after commas; trailing arguments are Hydra overrides for
+every row. On a machine that other jobs share, ``--threads 1`` keeps the timings sane: two
 threads on oversubscribed cores wait on each other (10-40x slower updates, seen here).
 """
 from __future__ import annotations

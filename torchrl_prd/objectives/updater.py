@@ -106,11 +106,11 @@ class ActorCriticUpdater:
             data must be ``[trajectories, T]`` (a collector's batch of a vectorised env is
             ``[num_envs, T]``).
         epochs (int): passes of the joint step over the batch. Defaults to 1.
+        minibatches (int): random minibatches of frames per epoch (PPO). Defaults to 1.
         critic_in_joint_step (bool): whether the joint step steps the critic too, on its
             ``loss_critic`` term. ``False``: the joint step steps the actor alone, and the
             critic learns in its own steps only (it needs ``critic_minibatch_episodes > 0``).
             Defaults to True.
-        minibatches (int): random minibatches of frames per epoch (PPO). Defaults to 1.
         schedules (iterable of LinearSchedule): stepped by the episodes that ended in each
             batch, e.g. PRD's ε from 0 to 0.01 over the first 15k episodes.
         target_updater: a TorchRL target updater (``SoftUpdate``) of a loss with a target
@@ -235,8 +235,8 @@ class ActorCriticUpdater:
 
     def joint_step(self, data: TensorDictBase) -> TensorDictBase:
         """``epochs`` passes over ``data``, one actor and (``critic_in_joint_step``) one
-        critic step per minibatch of frames; returns the first step's loss terms. Raises :class:`NonFiniteLossError`
-        before stepping if a term is not finite."""
+        critic step per minibatch of frames; returns the first step's loss terms. Raises
+        :class:`NonFiniteLossError` before stepping if a term is not finite."""
         if self.epochs > 1 or self.minibatches > 1:
             data = self.fixed_advantage(data)  # a frame carries its advantage from here on
         first = None
