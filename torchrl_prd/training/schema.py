@@ -79,7 +79,7 @@ class AlgorithmConfig:
     epochs: int = MISSING  # optimisation passes over each batch
     minibatches: int = MISSING  # random minibatches of frames per epoch (> 1: fixed advantages)
     critic_minibatch_episodes: int = MISSING  # episodes per critic-only step; 0: none
-    critic_in_joint_step: bool = MISSING  # the joint step steps the critic too (false: its own steps only)
+    critic_in_joint_step: bool = MISSING  # the joint step steps the critic too (false: own steps)
 
 
 @dataclass
